@@ -1,0 +1,51 @@
+# softtrack: `make setup` prepares a fresh Debian bookworm machine, `make test` runs every test.
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+ROOT := $(CURDIR)
+VENV := $(ROOT)/.venv
+PY := $(VENV)/bin/python
+WS := $(ROOT)/build/catkin_ws
+# Debian's ROS lives under /usr; the workspace overlays it. Every ROS step runs in this environment.
+ROSENV := source $(WS)/devel/setup.bash
+CATKIN_ARGS := -DPYTHON_EXECUTABLE=$(PY) -DPython3_EXECUTABLE=$(PY) -DCMAKE_BUILD_TYPE=Release \
+               -DCATKIN_ENABLE_TESTING=ON
+# Each test run uses its own ROS master port so that it never talks to a user's roscore.
+export ROS_MASTER_URI ?= http://localhost:11411
+
+.PHONY: setup debs venv workspace build test test-python test-ros bench demo clean
+
+setup: debs venv workspace
+
+debs:
+	tools/install-debian-packages.sh
+
+# The venv is rebuilt only when requirements.txt or setup.py changes.
+venv: $(VENV)/.installed
+$(VENV)/.installed: requirements.txt setup.py
+	test -x $(PY) || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $@
+
+# A catkin workspace in the ignored build/ folder, with this repository linked as src/softtrack.
+workspace: venv
+	mkdir -p $(WS)/src
+	ln -sfn $(ROOT) $(WS)/src/softtrack
+	cd $(WS) && catkin_make $(CATKIN_ARGS) 2>&1 | tools/quiet-build.sh
+
+build: workspace
+
+test: test-python test-ros
+
+test-python:
+	$(PY) -m pytest -q test/python
+
+test-ros:
+	cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | tools/quiet-build.sh
+	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results
+
+bench:
+	$(PY) -m softtrack bench
+
+clean:
+	rm -rf build

@@ -1,0 +1,1 @@
+<library path="lib/libsofttrack_nodelets"></library>

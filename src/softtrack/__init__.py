@@ -1,0 +1,7 @@
+"""softtrack: real-time tracking of a surgeon-drawn active constraint on soft tissue.
+
+The tracker core (this package, except ``softtrack.ros``) is plain Python with numpy, OpenCV and
+scikit; it imports nothing from ROS.  Start with :class:`softtrack.tracker.Tracker`.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,6 @@
+"""`python -m softtrack ...` is the same as the `softtrack` command."""
+import sys
+
+from softtrack.cli import main
+
+sys.exit(main())

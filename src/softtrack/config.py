@@ -1,0 +1,180 @@
+"""The one place for softtrack's tracker parameters and their defaults.
+
+Every default below is the thesis's value (its chapter 4) unless the comment says otherwise.  The
+command line, the ROS nodes (as private parameters of the same names) and the benchmarks all read
+this dataclass; nothing else holds a default.
+
+Two presets exist:
+
+* ``realtime`` (the default): re-initialization runs in a background worker so that no frame waits
+  for it, and re-initialization places the polygon by a RANSAC homography of the best matching
+  template (more exact than a Chan-Vese contour) with the faster AKAZE features.
+* ``thesis``: the thesis's pipeline as published: synchronous re-initialization, KAZE everywhere,
+  convex hull + morphological Chan-Vese contour as the new active constraint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Any, Dict, Mapping
+
+MODES = ("realtime", "thesis")
+DETECTORS = ("kaze", "akaze")
+REINIT_METHODS = ("homography", "chan_vese")
+
+
+@dataclass
+class TrackerConfig:
+    # --- which pipeline ----------------------------------------------------------------------
+    #: "realtime": re-initialization in a background worker; "thesis": synchronous, as published.
+    mode: str = "realtime"
+    #: feature detector/descriptor for trackers, templates and re-initialization.
+    detector: str = "akaze"
+    #: how re-initialization turns the matched cluster into a polygon.
+    reinit_method: str = "homography"
+
+    # --- 1. pre-processing ----------------------------------------------------------------------
+    scale: float = 0.5  #: resize factor of the input frame
+    clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab
+    clahe_tiles: int = 8  #: CLAHE tile grid (tiles x tiles)
+    gamma: float = 0.5  #: gamma correction, out = in ** gamma (brightens dark tissue)
+    gaussian_ksize: int = 5  #: Gaussian blur kernel, pixels
+    #: Canny hysteresis thresholds as fractions of the frame's largest gradient magnitude (the
+    #: normalisation of MATLAB's edge(..., 'canny', [low high]), which the thesis used).
+    canny_high: float = 0.0783
+    canny_low: float = 0.0313
+
+    # --- 2. features --------------------------------------------------------------------------
+    kaze_threshold: float = 1e-4
+    kaze_octaves: int = 3
+    kaze_octave_layers: int = 3
+    akaze_threshold: float = 1e-4  # not in the thesis: AKAZE's counterpart of the KAZE threshold
+    #: at most this many trackers are started (strongest first); not in the thesis, bounds LK time.
+    max_trackers: int = 300
+    #: features kept per template and per frame for matching (strongest first); bounds matching time.
+    max_template_features: int = 400
+    max_frame_features: int = 3000
+
+    # --- 3. Lucas-Kanade and homography -------------------------------------------------------
+    lk_window: int = 31  #: LK window (lk_window x lk_window)
+    lk_levels: int = 4  #: pyramid levels (OpenCV maxLevel = levels - 1)
+    lk_max_iterations: int = 30
+    #: forward-backward error (px) above which a tracker dies; the thesis had none (0 = off).
+    lk_fb_threshold: float = 2.0
+    ransac_threshold: float = 25.0  #: RANSAC reprojection threshold, px of the processed frame
+    min_homography_points: int = 8
+
+    # --- 4. failure detection -----------------------------------------------------------------
+    #: tracking fails when live trackers fall below this fraction of those initialized
+    min_live_fraction: float = 0.8
+    #: tracking fails when the live trackers' centroid lies farther than
+    #: delta = delta_area_factor * sqrt(AC area) + delta_frame_factor * frame diagonal
+    #: from the AC centroid (both measured in the processed frame).
+    delta_area_factor: float = 0.5
+    delta_frame_factor: float = 0.02
+    #: fewer live trackers than this is always a failure (a homography needs points)
+    min_trackers: int = 8
+
+    # --- 5. model buffer ----------------------------------------------------------------------
+    buffer_most_features: int = 3
+    buffer_strongest_response: int = 3
+    buffer_best_reinit: int = 3
+    buffer_latest: int = 3
+    response_top_n: int = 40  #: mean response of a template's strongest N features
+    #: a tracking frame may enter the "most features" group at >= 85 % live trackers, the
+    #: "strongest response" group at >= 75 %, the "latest" group at >= 65 %.
+    buffer_features_live: float = 0.85
+    buffer_response_live: float = 0.75
+    buffer_latest_live: float = 0.65
+    #: a tracking frame is offered to the buffer every this many frames (feature extraction costs)
+    buffer_interval: int = 10
+
+    # --- 6. re-initialization -----------------------------------------------------------------
+    match_ratio: float = 0.8  #: Lowe ratio test on the two nearest descriptors (1 = off)
+    #: DBSCAN min points and radius at the reference frame size 640x360 and the reference AC area
+    #: below; scaled with frame diagonal (radius) and AC area (min points).
+    dbscan_min_samples: int = 35
+    dbscan_eps: float = 25.0
+    dbscan_reference_diagonal: float = 734.4  # sqrt(640**2 + 360**2)
+    dbscan_reference_area: float = 15000.0  # px^2 at 640x360 (a typical AC of the thesis)
+    dbscan_min_samples_floor: int = 8
+    chan_vese_lambda1: float = 8.0
+    chan_vese_lambda2: float = 0.4
+    chan_vese_iterations: int = 40
+    chan_vese_smoothing: int = 1
+    #: margin (fraction of hull size) around the convex hull in which Chan-Vese may grow
+    chan_vese_margin: float = 0.25
+    opening_radius: int = 3  #: px of the processed frame
+    erosion_radius: int = 2
+    reliability_accept: float = 0.6  #: a re-initialization below this is rejected
+    reliability_green: float = 0.85  #: overlay: green at or above, red below accept, else yellow
+    min_reinit_inliers: int = 12  #: homography re-initialization: inliers of the best template
+    #: homography re-initialization: the new polygon's area must be within this factor of the
+    #: template polygon's area
+    max_area_change: float = 3.0
+    #: a frame's live trackers give the tracker-reliability circle: live / initialized
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def preset(cls, mode: str, **overrides: Any) -> "TrackerConfig":
+        """The configuration of a named mode (``realtime`` or ``thesis``), with overrides."""
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+        values: Dict[str, Any] = {"mode": mode}
+        if mode == "thesis":
+            values.update(detector="kaze", reinit_method="chan_vese", lk_fb_threshold=0.0)
+        values.update(overrides)
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> "TrackerConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> "TrackerConfig":
+        """Builds a config from a mapping (e.g. ROS private parameters); unknown keys are an error.
+
+        A ``mode`` key selects the preset first; the other keys override it.
+        """
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"unknown tracker parameter(s): {', '.join(unknown)}")
+        typed = {k: _coerce(known[k].type, k, v) for k, v in values.items()}
+        mode = typed.pop("mode", "realtime")
+        return cls.preset(mode, **typed)
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, not {self.detector!r}")
+        if self.reinit_method not in REINIT_METHODS:
+            raise ValueError(
+                f"reinit_method must be one of {', '.join(REINIT_METHODS)}, not {self.reinit_method!r}")
+        if not 0.05 <= self.scale <= 1.0:
+            raise ValueError(f"scale must be in [0.05, 1], not {self.scale}")
+        if self.gaussian_ksize % 2 == 0 or self.lk_window % 2 == 0:
+            raise ValueError("gaussian_ksize and lk_window must be odd")
+        if not 0.0 < self.canny_low <= self.canny_high <= 1.0:
+            raise ValueError("need 0 < canny_low <= canny_high <= 1")
+        if not 0.0 < self.reliability_accept <= self.reliability_green <= 1.0:
+            raise ValueError("need 0 < reliability_accept <= reliability_green <= 1")
+        if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:
+            raise ValueError("lk_levels >= 1, max_trackers >= 3 and buffer_interval >= 1 are required")
+
+
+def _coerce(type_name: Any, key: str, value: Any) -> Any:
+    """ROS parameters arrive as int where a float is meant (``scale: 1``); accept that, no more."""
+    kind = {"float": float, "int": int, "str": str}.get(str(type_name), None)
+    if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if kind is not None and not isinstance(value, kind) or isinstance(value, bool):
+        raise ValueError(f"tracker parameter {key} must be a {type_name}, not {value!r}")
+    return value
