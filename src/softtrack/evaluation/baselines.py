@@ -15,7 +15,6 @@ adds timing and writes OUT.jsonl.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Iterator, Optional, Tuple
@@ -26,9 +25,6 @@ import numpy as np
 from softtrack.cli import UserError
 
 from .records import parse_polygon, write_out_line
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
 
 class LKHomographyBaseline:
     """Pyramidal LK + RANSAC homography from frame 0, no re-detection (module docstring)."""
@@ -107,45 +103,33 @@ BASELINES = {"lk": LKHomographyBaseline, "csrt": CSRTBaseline}
 
 
 def iter_frames(source) -> Iterator[np.ndarray]:
-    """BGR frames of a video file or of a folder of images (file-name order)."""
-    source = Path(source)
-    if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise UserError(f"no images in {source}")
-        for path in files:
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if image is None:
-                raise UserError(f"cannot read image {path}")
-            yield image
-        return
-    if not source.exists():
-        raise UserError(f"input not found: {source}")
-    capture = cv2.VideoCapture(str(source))
-    if not capture.isOpened():
-        raise UserError(f"cannot open video {source}")
+    """BGR frames of a video file or a folder of images (the tracker's own frame reader).
+
+    The source is opened at once (a missing input fails before any output is written)."""
+    from softtrack.frames import FrameSource, InputError
+
     try:
-        while True:
-            ok, image = capture.read()
-            if not ok:
-                break
-            yield image
-    finally:
-        capture.release()
+        frames = FrameSource(str(source))
+    except InputError as exc:
+        raise UserError(str(exc)) from None
+
+    def generate():
+        try:
+            for _, image in frames:
+                yield cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+        except InputError as exc:
+            raise UserError(str(exc)) from None
+        finally:
+            frames.close()
+
+    return generate()
 
 
 def load_polygon_file(path) -> np.ndarray:
     """The polygon of a POLY.json file ({"polygon": [[x, y], ...]}), at least 3 points."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"polygon file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UserError(f"cannot read polygon file {path}: {exc}") from None
-    if not isinstance(data, dict) or "polygon" not in data:
-        raise UserError(f'{path}: expected {{"polygon": [[x, y], ...]}}')
-    polygon = parse_polygon(data["polygon"], str(path))
+    from softtrack.track_cli import read_polygon_file
+
+    polygon = parse_polygon(read_polygon_file(str(path)), str(path))
     if polygon is None or len(polygon) < 3:
         raise UserError(f"{path}: the polygon needs at least 3 points")
     return polygon
@@ -173,10 +157,11 @@ def run(method: str, frames, polygon: np.ndarray, stream) -> int:
 
 def run_baseline_cli(method: str, source, polygon_path, output) -> int:
     polygon = load_polygon_file(polygon_path)
+    frames = iter_frames(source)
     output = Path(output)
     try:
         with output.open("w") as stream:
-            count = run(method, iter_frames(source), polygon, stream)
+            count = run(method, frames, polygon, stream)
     except OSError as exc:
         raise UserError(f"cannot write {output}: {exc}") from None
     if count == 0:

@@ -46,13 +46,12 @@ def _positive_int(text: str) -> int:
     return value
 
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
 def infer_image_size(gt_path: Path):
     """(width, height) of the first image in ``left/`` next to GT.jsonl (the simulator's layout),
     or None."""
     import cv2
+
+    from softtrack.frames import IMAGE_SUFFIXES
 
     folder = gt_path.parent / "left"
     if not folder.is_dir():
