@@ -1,0 +1,66 @@
+"""softtrack suite: the summary figures, the averages and the target verdicts."""
+
+import pytest
+
+from softtrack.evaluation import suite
+
+
+def row(jv, f05, f08, hidden, claimed, events, ms=20.0):
+    return {"mean_jaccard_visible": jv, "mean_jaccard_claimed": jv, "f1_05_strict": f05,
+            "f1_05_thesis": f05, "f1_08_strict": f08, "f1_08_thesis": f08,
+            "hidden_frames": hidden, "hidden_claimed": claimed,
+            "hidden_claimed_pct": 100.0 * claimed / hidden if hidden else None,
+            "recovery_events": events, "recovery_mean_frames": None, "ms_median": ms,
+            "ms_p99": 2 * ms, "frames": 100}
+
+
+def event(frames=None, window=None):
+    return {"visible_again": 10, "recovered_at": None if frames is None else 10 + frames,
+            "frames": frames, "window": window}
+
+
+def test_recovery_verdict_counts_only_events_the_tracker_had_time_for():
+    verdict = suite.recovery_verdict([event(2), event(4), event(None, 3), event(None, 40)], 5)
+    assert verdict == {"events": 4, "judged": 3, "recovered": 2, "not_recovered": 1, "late": 0,
+                       "mean_frames": 3.0, "max_frames": 4}
+
+
+def test_aggregate_averages_scenarios_and_pools_hidden_frames():
+    rows = {"exp1": {"realtime": row(0.9, 1.0, 0.8, 100, 1, [event(1)])},
+            "exp2": {"realtime": row(0.7, 0.8, 0.6, 0, 0, [event(3)])},
+            "exp3": {"realtime": None}}  # a failed run is left out
+    average = suite.aggregate(rows, "realtime", ["exp1", "exp2", "exp3"])
+    assert average["runs"] == 2
+    assert average["mean_jaccard_visible"] == pytest.approx(0.8)
+    assert average["f1_05_strict"] == pytest.approx(0.9)
+    assert average["hidden_claimed_pct"] == pytest.approx(1.0)  # 1 of 100, pooled
+    assert average["recovery_mean_frames"] == 2 and average["recovery_max_frames"] == 3
+
+
+def test_targets_pass_and_fail_honestly():
+    good = suite.aggregate({"e": {"m": row(0.85, 0.95, 0.8, 200, 2, [event(5)])}}, "m", ["e"])
+    assert [c["passed"] for c in suite.check_targets(good)] == [True] * 5
+    bad = suite.aggregate({"e": {"m": row(0.79, 0.89, 0.74, 100, 3, [event(6)])}}, "m", ["e"])
+    assert [c["passed"] for c in suite.check_targets(bad)] == [False] * 5
+    lost = suite.aggregate({"e": {"m": row(0.9, 1, 1, 10, 0, [event(1), event(None, 50)])}},
+                           "m", ["e"])
+    recovery = suite.check_targets(lost)[-1]
+    assert recovery["passed"] is False and "1 event(s) not recovered" in recovery["value"]
+    unmeasured = suite.check_targets({"runs": 0})
+    assert all(c["passed"] is None for c in unmeasured)
+
+
+def test_summary_table_has_every_run_and_the_average():
+    rows = {"exp1": {"realtime": row(0.9, 1.0, 0.8, 100, 1, [event(1)]), "lk": None}}
+    text = suite.summary_table(rows, ["exp1"], ["realtime", "lk"], markdown=True)
+    assert "| exp1 | realtime | 0.900 |" in text
+    assert "| exp1 | lk | failed |" in text
+    assert "| average | realtime | 0.900 |" in text
+
+
+def test_unknown_method_is_a_one_line_error(tmp_path, capsys):
+    from softtrack.cli import main
+
+    assert main(["suite", "--out", str(tmp_path), "--methods", "realtime,magic"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "magic" in err
