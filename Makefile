@@ -47,5 +47,11 @@ test-ros:
 bench:
 	$(PY) -m softtrack bench
 
+# The benchmark suite (simulate -> track -> evaluate, 5 scenarios x 4 methods); SUITE_ARGS e.g.
+# "--frames 300". Writes suite-out/ (ignored) and the combined report docs/results.md.
+.PHONY: suite
+suite:
+	$(PY) -m softtrack suite --out $(ROOT)/suite-out --markdown $(ROOT)/docs/results.md $(SUITE_ARGS)
+
 clean:
 	rm -rf build
