@@ -90,7 +90,11 @@ def jaccard(a: np.ndarray, b: np.ndarray, image_size: Optional[Tuple[int, int]] 
     b = np.asarray(b, np.float64).reshape(-1, 2)
     if len(a) < 3 or len(b) < 3:
         return 0.0
-    grid = _grid([_box(a), _box(b)], image_size)
+    box_a, box_b = _box(a), _box(b)
+    if (box_a[2] <= box_b[0] or box_b[2] <= box_a[0] or box_a[3] <= box_b[1]
+            or box_b[3] <= box_a[1]):
+        return 0.0  # disjoint bounding boxes
+    grid = _grid([box_a, box_b], image_size)
     if grid is None:
         return 0.0
     mask_a, mask_b = _raster(a, grid), _raster(b, grid)
@@ -105,6 +109,9 @@ def inside_fraction(polygon: np.ndarray, image_size: Tuple[int, int]) -> float:
     polygon = np.asarray(polygon, np.float64).reshape(-1, 2)
     if len(polygon) < 3:
         return 0.0
+    x_min, y_min, x_max, y_max = _box(polygon)
+    if x_min >= 0 and y_min >= 0 and x_max <= image_size[0] and y_max <= image_size[1]:
+        return 1.0  # the whole polygon is in view: no need to rasterise
     grid = _grid([_box(polygon)], None)
     if grid is None:
         return 0.0
