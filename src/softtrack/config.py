@@ -1,6 +1,7 @@
 """The one place for softtrack's tracker parameters and their defaults.
 
-Every default below is the thesis's value (its chapter 4) unless the comment says otherwise.  The
+The defaults are the ``realtime`` preset.  Every one is the thesis's value (its chapter 4) except
+those in ``THESIS_OVERRIDES``, whose comments say why softtrack departs from the thesis.  The
 command line, the ROS nodes (as private parameters of the same names) and the benchmarks all read
 this dataclass; nothing else holds a default.
 
@@ -20,6 +21,15 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Dict, Mapping
 
 MODES = ("realtime", "thesis")
+
+#: Where the realtime preset (the dataclass defaults) departs from the thesis, the thesis's value.
+THESIS_OVERRIDES: Dict[str, Any] = {
+    "detector": "kaze",
+    "reinit_method": "chan_vese",
+    "lk_fb_threshold": 0.0,
+    "ransac_threshold": 25.0,
+    "replenish_fraction": 0.0,
+}
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
 
@@ -60,9 +70,15 @@ class TrackerConfig:
     lk_window: int = 31  #: LK window (lk_window x lk_window)
     lk_levels: int = 4  #: pyramid levels (OpenCV maxLevel = levels - 1)
     lk_max_iterations: int = 30
-    #: forward-backward error (px) above which a tracker dies; the thesis had none (0 = off).
+    #: forward-backward error (px) above which a tracker dies (thesis: none, 0 = off).
     lk_fb_threshold: float = 2.0
-    ransac_threshold: float = 25.0  #: RANSAC reprojection threshold, px of the processed frame
+    #: RANSAC reprojection threshold of the frame-to-frame homography, px of the processed frame
+    #: (thesis: 25; so loose that trackers on a passing instrument pull the AC along).
+    ransac_threshold: float = 6.0
+    #: when live trackers fall below this fraction of those started, new ones are detected inside
+    #: the AC while tracking still holds (thesis: never, 0 = off); their positions in the reference
+    #: frame come from the inverse homography, so the AC does not drift.
+    replenish_fraction: float = 0.9
     min_homography_points: int = 8
 
     # --- 4. failure detection -----------------------------------------------------------------
@@ -101,7 +117,9 @@ class TrackerConfig:
     dbscan_min_samples_floor: int = 8
     chan_vese_lambda1: float = 8.0
     chan_vese_lambda2: float = 0.4
-    chan_vese_iterations: int = 40
+    #: the thesis does not state it; on tissue whose hue varies little, more iterations let
+    #: the strong inside weight (lambda1) shrink the region to nothing
+    chan_vese_iterations: int = 10
     chan_vese_smoothing: int = 1
     #: margin (fraction of hull size) around the convex hull in which Chan-Vese may grow
     chan_vese_margin: float = 0.25
@@ -109,11 +127,11 @@ class TrackerConfig:
     erosion_radius: int = 2
     reliability_accept: float = 0.6  #: a re-initialization below this is rejected
     reliability_green: float = 0.85  #: overlay: green at or above, red below accept, else yellow
+    reinit_ransac_threshold: float = 4.0  #: homography re-initialization, px
     min_reinit_inliers: int = 12  #: homography re-initialization: inliers of the best template
     #: homography re-initialization: the new polygon's area must be within this factor of the
     #: template polygon's area
     max_area_change: float = 3.0
-    #: a frame's live trackers give the tracker-reliability circle: live / initialized
 
     def __post_init__(self) -> None:
         self.validate()
@@ -126,7 +144,7 @@ class TrackerConfig:
             raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
         values: Dict[str, Any] = {"mode": mode}
         if mode == "thesis":
-            values.update(detector="kaze", reinit_method="chan_vese", lk_fb_threshold=0.0)
+            values.update(THESIS_OVERRIDES)
         values.update(overrides)
         return cls(**values)
 

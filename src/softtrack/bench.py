@@ -1,0 +1,125 @@
+"""`softtrack bench`: per-frame processing time of the tracker, in both modes.
+
+The input is a 1280x720 sequence made from a real in-vivo frame under a known smooth motion, with a
+short black-out every ``--every`` frames and a jump of the view after it, so each black-out forces a
+re-initialization.  Frames are fed at ``--fps`` like a camera would (the realtime mode's worker
+runs while frames keep arriving).  Printed: per-frame time (median, p99, max) for tracking frames,
+for frames during re-initialization and for all frames; the duration of re-initializations; the
+machine.  A benchmark, not a test: it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmark per-frame time in realtime and thesis modes",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--every", type=int, default=60, help="a black-out every this many frames")
+    p.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT of the input frames")
+    p.add_argument("--fps", type=float, default=25.0, help="input rate; 0 = as fast as possible")
+    p.add_argument("--modes", default="realtime,thesis")
+    p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.set_defaults(func=run)
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import cv2
+    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}, OpenCV {cv2.__version__}")
+
+
+def stats(values) -> dict:
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return {"n": 0, "median": None, "p99": None, "max": None}
+    return {"n": int(len(v)), "median": round(float(np.median(v)), 2),
+            "p99": round(float(np.percentile(v, 99)), 2), "max": round(float(v.max()), 2)}
+
+
+def run_mode(frames, polygon, mode: str, fps: float) -> dict:
+    from softtrack.config import TrackerConfig
+    from softtrack.tracker import Tracker
+
+    tracker = Tracker(TrackerConfig.preset(mode))
+    period = 1.0 / fps if fps > 0 else 0.0
+    tracking, reinit, all_ms = [], [], []
+    tracker.init(frames[0], polygon)
+    start = time.perf_counter()
+    n_reinit_start = 0
+    for i, frame in enumerate(frames[1:], 1):
+        if period:
+            wait = start + i * period - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        before = len(tracker.reinit_history)
+        r = tracker.update(frame)
+        ran_reinit = mode == "thesis" and len(tracker.reinit_history) > before
+        all_ms.append(r.ms)
+        (reinit if r.phase == "reinit" or ran_reinit else tracking).append(r.ms)
+    tracker.close()
+    history = tracker.reinit_history
+    accepted = [o.ms for o in history if o.accepted]
+    return {
+        "mode": mode,
+        "tracking_ms": stats(tracking),
+        "reinit_frame_ms": stats(reinit),
+        "all_frames_ms": stats(all_ms),
+        "reinit_attempts": len(history),
+        "reinit_accepted": len(accepted),
+        "accepted_reinit_duration_ms": stats(accepted),
+        "all_reinit_duration_ms": stats([o.ms for o in history]),
+    }
+
+
+def run(args) -> int:
+    from softtrack.cli import UserError
+    from softtrack.synthetic import iter_blackout_sequence
+
+    try:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--size must be WIDTHxHEIGHT, not {args.size!r}") from None
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = [m for m in modes if m not in ("realtime", "thesis")]
+    if bad or args.frames < 10 or args.every < 5:
+        raise UserError("--modes takes realtime,thesis; --frames >= 10; --every >= 5")
+    seq = iter_blackout_sequence(args.frames, (w, h), every=args.every)
+    out = {"machine": machine(), "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, "
+                                          f"black-out every {args.every}", "modes": []}
+    for mode in modes:
+        out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps))
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"machine: {out['machine']}")
+    print(f"input:   {out['input']}")
+    print(f"{'mode':9} {'frames':22} {'n':>5} {'median ms':>10} {'p99 ms':>9} {'max ms':>9}")
+    for m in out["modes"]:
+        for key, label in (("tracking_ms", "tracking"), ("reinit_frame_ms", "during re-init"),
+                           ("all_frames_ms", "all"), ("accepted_reinit_duration_ms", "re-init (accepted)"),
+                           ("all_reinit_duration_ms", "re-init (all tries)")):
+            s = m[key]
+            fmt = lambda v: "-" if v is None else f"{v:.1f}"
+            print(f"{m['mode']:9} {label:22} {s['n']:>5} {fmt(s['median']):>10} {fmt(s['p99']):>9} "
+                  f"{fmt(s['max']):>9}")
+        print(f"{m['mode']:9} re-initializations: {m['reinit_accepted']} accepted of "
+              f"{m['reinit_attempts']} attempts")
+    return 0

@@ -1,0 +1,173 @@
+"""Polygon geometry: validation, masks, areas, Jaccard index.  Pure functions on numpy arrays.
+
+Polygons are ``(N, 2)`` float arrays of ``(x, y)`` pixel coordinates, vertices in order.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+#: fillPoly's fixed-point shift: polygons are rasterised with 1/16 px vertex precision.
+_SHIFT = 4
+
+
+class PolygonError(ValueError):
+    """A polygon that cannot be an active constraint; the message says why, in one line."""
+
+
+def as_polygon(points: Sequence[Sequence[float]]) -> np.ndarray:
+    """Converts a list of ``[x, y]`` to an ``(N, 2)`` float64 array, checking only the shape."""
+    try:
+        poly = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PolygonError("polygon must be a list of [x, y] number pairs") from None
+    if poly.ndim != 2 or poly.shape[1] != 2:
+        raise PolygonError("polygon must be a list of [x, y] number pairs")
+    return poly
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    """Unsigned shoelace area."""
+    x, y = poly[:, 0], poly[:, 1]
+    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
+
+
+def polygon_centroid(poly: np.ndarray) -> np.ndarray:
+    """Area centroid of a simple polygon (the vertex mean for a degenerate one)."""
+    x, y = poly[:, 0], poly[:, 1]
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+    a = cross.sum() / 2.0
+    if abs(a) < 1e-9:
+        return poly.mean(axis=0)
+    cx = ((x + np.roll(x, -1)) * cross).sum() / (6.0 * a)
+    cy = ((y + np.roll(y, -1)) * cross).sum() / (6.0 * a)
+    return np.array([cx, cy])
+
+
+def _segments_cross(p1, p2, q1, q2) -> bool:
+    """Proper or touching intersection of segments p1p2 and q1q2."""
+
+    def orient(a, b, c):
+        v = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        return 0 if abs(v) < 1e-12 else (1 if v > 0 else -1)
+
+    def on_segment(a, b, c):
+        return (min(a[0], b[0]) - 1e-12 <= c[0] <= max(a[0], b[0]) + 1e-12
+                and min(a[1], b[1]) - 1e-12 <= c[1] <= max(a[1], b[1]) + 1e-12)
+
+    o1, o2 = orient(p1, p2, q1), orient(p1, p2, q2)
+    o3, o4 = orient(q1, q2, p1), orient(q1, q2, p2)
+    if o1 != o2 and o3 != o4:
+        return True
+    return ((o1 == 0 and on_segment(p1, p2, q1)) or (o2 == 0 and on_segment(p1, p2, q2))
+            or (o3 == 0 and on_segment(q1, q2, p1)) or (o4 == 0 and on_segment(q1, q2, p2)))
+
+
+def is_self_intersecting(poly: np.ndarray) -> bool:
+    """True when two non-adjacent edges of the closed polygon meet.  O(N^2): for drawn polygons."""
+    n = len(poly)
+    for i in range(n):
+        a1, a2 = poly[i], poly[(i + 1) % n]
+        for j in range(i + 1, n):
+            if j == i or (j + 1) % n == i or j == (i + 1) % n:
+                continue  # adjacent edges share a vertex
+            if _segments_cross(a1, a2, poly[j], poly[(j + 1) % n]):
+                return True
+    return False
+
+
+def validate_polygon(points, frame_size: Tuple[int, int], max_vertices: int = 1000) -> np.ndarray:
+    """Checks that ``points`` can be an active constraint on a frame of ``(width, height)``.
+
+    Returns the polygon as an ``(N, 2)`` array; raises :class:`PolygonError` naming the problem:
+    fewer than 3 vertices, too many, non-finite coordinates, zero area, self-intersection, or a
+    vertex outside the frame.  Consecutive duplicate vertices (a double click) are dropped first.
+    """
+    poly = as_polygon(points)
+    if not np.all(np.isfinite(poly)):
+        raise PolygonError("polygon has non-finite coordinates")
+    keep = np.any(np.abs(poly - np.roll(poly, 1, axis=0)) > 1e-9, axis=1) if len(poly) > 1 else [True]
+    poly = poly[np.asarray(keep, dtype=bool)]
+    if len(poly) < 3:
+        raise PolygonError(f"polygon needs at least 3 distinct vertices, got {len(poly)}")
+    if len(poly) > max_vertices:
+        raise PolygonError(f"polygon has {len(poly)} vertices; at most {max_vertices} are accepted")
+    width, height = frame_size
+    outside = (poly[:, 0] < 0) | (poly[:, 1] < 0) | (poly[:, 0] > width - 1) | (poly[:, 1] > height - 1)
+    if outside.any():
+        x, y = poly[np.argmax(outside)]
+        raise PolygonError(
+            f"polygon vertex ({x:g}, {y:g}) lies outside the {width}x{height} frame")
+    if polygon_area(poly) < 1.0:
+        raise PolygonError("polygon has zero area")
+    if is_self_intersecting(poly):
+        raise PolygonError("polygon is self-intersecting")
+    return poly
+
+
+def polygon_mask(poly: np.ndarray, shape: Tuple[int, int]) -> np.ndarray:
+    """A uint8 mask (0/255) of ``shape = (height, width)`` with the polygon filled."""
+    mask = np.zeros(shape, np.uint8)
+    pts = np.round(np.asarray(poly) * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(mask, [pts], 255, lineType=cv2.LINE_8, shift=_SHIFT)
+    return mask
+
+
+def mask_jaccard(a: np.ndarray, b: np.ndarray) -> float:
+    """Jaccard index |a and b| / |a or b| of two boolean-like masks (1.0 when both are empty)."""
+    a, b = a > 0, b > 0
+    union = np.count_nonzero(a | b)
+    return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+def polygon_jaccard(p: np.ndarray, q: np.ndarray) -> float:
+    """Jaccard index of two polygons, rasterised together on their joint bounding box."""
+    both = np.vstack([p, q])
+    origin = np.floor(both.min(axis=0)) - 1
+    size = np.ceil(both.max(axis=0) - origin).astype(int) + 2
+    shape = (int(size[1]), int(size[0]))
+    return mask_jaccard(polygon_mask(p - origin, shape), polygon_mask(q - origin, shape))
+
+
+def transform_points(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Applies the 3x3 homography ``h`` to ``(N, 2)`` points."""
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 1, 2)
+    return cv2.perspectiveTransform(pts, h).reshape(-1, 2)
+
+
+def largest_contour(mask: np.ndarray, epsilon: float = 1.0) -> Optional[np.ndarray]:
+    """The outer contour of the largest blob of ``mask`` as a simplified polygon, or None."""
+    contours, _ = cv2.findContours((mask > 0).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    best = max(contours, key=cv2.contourArea)
+    approx = cv2.approxPolyDP(best, epsilon, True).reshape(-1, 2).astype(np.float64)
+    return approx if len(approx) >= 3 else None
+
+
+def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: float) -> bool:
+    """Rejects homographies that fold, flip or blow up the polygon (RANSAC can return them)."""
+    if h is None or not np.all(np.isfinite(h)):
+        return False
+    if abs(h[2, 2]) < 1e-12:
+        return False
+    h = h / h[2, 2]
+    # every vertex must stay on the camera's side of the line at infinity (no fold-over)
+    denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + 1.0
+    if np.any(denom <= 1e-3):
+        return False
+    moved = transform_points(h, poly)
+    a0, a1 = polygon_area(poly), polygon_area(moved)
+    if a0 <= 0 or not (1.0 / max_area_change <= a1 / a0 <= max_area_change):
+        return False
+    # orientation must be preserved (no mirror image)
+    return _signed_area(poly) * _signed_area(moved) > 0
+
+
+def _signed_area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0

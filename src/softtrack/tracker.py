@@ -1,0 +1,509 @@
+"""The active-constraint tracker, with an API in the spirit of OpenCV's trackers.
+
+    tracker = Tracker(TrackerConfig.preset("realtime"))
+    tracker.init(first_frame, polygon)          # polygon: (N, 2) in first_frame's pixels
+    for frame in frames:
+        result = tracker.update(frame)          # TrackResult: polygon or None, phase, ...
+    tracker.close()
+
+Per frame: pre-processing, pyramidal Lucas-Kanade of the trackers (features detected inside the AC),
+a RANSAC homography from the trackers' positions in the reference frame (the frame their AC was
+defined or re-found in) to their current positions, and the AC polygon moved by it.  Tracking fails
+when too few trackers live or when the live ones pile up on one side; then re-initialization looks
+for the AC with the model buffer's templates.
+
+Modes.  ``thesis`` re-initializes synchronously in ``update`` (each failed frame waits for it, as in
+the thesis).  ``realtime`` hands re-initialization to a background worker: ``update`` returns at
+once with phase ``reinit`` and no polygon; the worker, having found the AC in frame k, tracks it
+forward through the frames that arrived meanwhile, and the next ``update`` adopts it in the current
+frame.  Template extraction for the model buffer also runs in the worker.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+from typing import Deque, List, Optional, Tuple
+
+import cv2
+import numpy as np
+
+from softtrack import geometry
+from softtrack.config import TrackerConfig
+from softtrack.features import detect, make_detector
+from softtrack.model_buffer import ModelBuffer, Template, make_template
+from softtrack.preprocess import Processed, ensure_edges, preprocess
+from softtrack.reinit import ReinitOutcome, reinitialize
+
+INIT, TRACKING, REINIT = "init", "tracking", "reinit"
+
+#: frames kept for the realtime catch-up after a background re-initialization (10 s at 25 Hz)
+_MAX_LOG = 250
+
+
+class FrameError(ValueError):
+    """A frame the tracker cannot use; the message says why, in one line."""
+
+
+@dataclass
+class TrackResult:
+    polygon: Optional[np.ndarray]  #: the AC in input pixels, None when no AC is claimed
+    phase: str  #: "init", "tracking" or "reinit"
+    reliability: Optional[float]  #: reliability index of the AC's last (re-)initialization
+    tracker_reliability: Optional[float]  #: live trackers / trackers started
+    trackers: int  #: live trackers
+    ms: float  #: processing time of this frame
+    frame: int  #: index of the frame (0 = the init frame)
+    reinit_count: int = 0  #: accepted re-initializations so far
+
+    def to_json(self) -> dict:
+        return {
+            "frame": self.frame,
+            "phase": self.phase,
+            "polygon": None if self.polygon is None else [[round(float(x), 2), round(float(y), 2)]
+                                                          for x, y in self.polygon],
+            "reliability": None if self.reliability is None else round(float(self.reliability), 4),
+            "tracker_reliability": (None if self.tracker_reliability is None
+                                    else round(float(self.tracker_reliability), 4)),
+            "trackers": int(self.trackers),
+            "ms": round(float(self.ms), 3),
+        }
+
+
+def check_frame(frame, expected_size: Optional[Tuple[int, int]] = None) -> None:
+    """Raises :class:`FrameError` unless ``frame`` is an 8-bit BGR image of the expected size."""
+    if not isinstance(frame, np.ndarray):
+        raise FrameError("frame is not an image array")
+    if frame.size == 0 or frame.ndim < 2 or frame.shape[0] < 16 or frame.shape[1] < 16:
+        raise FrameError(f"frame of shape {frame.shape} is empty or smaller than 16x16")
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise FrameError("frame is not a 3-channel colour image (gray frames are not supported: "
+                         "re-initialization segments the hue)")
+    if frame.dtype != np.uint8:
+        raise FrameError(f"frame has dtype {frame.dtype}; 8-bit BGR is required")
+    if expected_size is not None and (frame.shape[1], frame.shape[0]) != expected_size:
+        raise FrameError(f"frame size changed from {expected_size[0]}x{expected_size[1]} to "
+                         f"{frame.shape[1]}x{frame.shape[0]}")
+
+
+@dataclass
+class _Track:
+    """The state of one tracking phase: trackers and the reference frame of the homography."""
+    ref_points: np.ndarray  #: (N, 2) float32, trackers in the reference frame
+    ref_polygon: np.ndarray  #: AC in the reference frame
+    points: np.ndarray  #: (N, 2) float32, trackers in the current frame
+    n_started: int  #: trackers at the last (re)start; live / n_started = tracker reliability
+    ref_anchor: np.ndarray  #: mean of the started trackers in the reference frame
+    polygon: np.ndarray  #: AC in the current frame
+    reliability: float
+
+
+class Tracker:
+    def __init__(self, config: Optional[TrackerConfig] = None):
+        self.config = config or TrackerConfig()
+        self.buffer = ModelBuffer(self.config)
+        self._size: Optional[Tuple[int, int]] = None
+        self._frame = -1
+        self._prev: Optional[Processed] = None
+        self._track: Optional[_Track] = None
+        self._phase = INIT
+        self._last_area = 0.0
+        self._reinit_count = 0
+        self._force = False
+        self._detector = make_detector(self.config)
+        self._lk = dict(winSize=(self.config.lk_window, self.config.lk_window),
+                        maxLevel=self.config.lk_levels - 1,
+                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                  self.config.lk_max_iterations, 0.01))
+        self._worker: Optional[_Worker] = None
+        self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
+        #: every finished re-initialization attempt, accepted or not (for benchmarks and logs)
+        self.reinit_history: List[ReinitOutcome] = []
+
+    # ---------------------------------------------------------------------------- public API
+    def init(self, frame: np.ndarray, polygon) -> TrackResult:
+        """Starts tracking ``polygon`` (input pixels) from ``frame``; raises on bad input."""
+        t0 = time.perf_counter()
+        check_frame(frame)
+        size = (frame.shape[1], frame.shape[0])
+        poly_in = geometry.validate_polygon(polygon, size)
+        self.close()
+        self.__init__(self.config)
+        self._size = size
+        self._frame = 0
+        p = preprocess(frame, self.config, with_edges=True)
+        poly = poly_in * self.config.scale
+        mask = geometry.polygon_mask(poly, p.gray.shape)
+        features = detect(self._detector, p.edges, mask)
+        points = features.points
+        if len(points) < self.config.min_trackers:
+            points = np.vstack([points, corner_points(p.gray, mask, self.config.max_trackers)])
+        if len(points) < 3:
+            raise geometry.PolygonError(
+                f"only {len(points)} trackable points inside the polygon: draw it over textured tissue")
+        self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config))
+        self._start_track(features.strongest(self.config.max_trackers).points
+                          if len(features) >= self.config.min_trackers else points, poly, 1.0)
+        self._prev = p
+        self._phase = INIT
+        if self.config.mode == "realtime":
+            self._worker = _Worker(self.config)
+        return self._result(t0, claim=True)
+
+    def update(self, frame: np.ndarray) -> TrackResult:
+        """Tracks the AC into ``frame``; raises :class:`FrameError` on a bad frame."""
+        if self._size is None:
+            raise RuntimeError("Tracker.update() called before init()")
+        t0 = time.perf_counter()
+        check_frame(frame, self._size)
+        self._frame += 1
+        p = preprocess(frame, self.config)
+        if self.config.mode == "realtime":
+            return self._update_realtime(p, t0)
+        return self._update_thesis(p, t0)
+
+    def force_reinit(self) -> None:
+        """The surgeon's manual switch: the next frame starts a re-initialization."""
+        self._force = True
+
+    def close(self) -> None:
+        """Stops the background worker (the tracker can be init()-ed again)."""
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    @property
+    def phase(self) -> str:
+        return self._phase
+
+    # ------------------------------------------------------------------------------ modes
+    def _update_thesis(self, p: Processed, t0: float) -> TrackResult:
+        if self._phase != REINIT and self._step(p):
+            self._phase = TRACKING
+            self._maybe_offer_template(p, synchronous=True)
+            self._prev = p
+            return self._result(t0, claim=True)
+        # failure or re-initialization pending: re-initialize on this very frame (blocking)
+        self._phase = REINIT
+        self._track = None
+        ensure_edges(p, self.config)
+        features = detect(self._detector, p.edges, None, self.config.max_frame_features)
+        outcome = reinitialize(p, features, self.buffer.templates(), self._last_area, self.config)
+        outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, self._frame
+        self._record(outcome)
+        self._prev = p
+        if outcome.accepted:
+            self._adopt(outcome, p)
+            return self._result(t0, claim=True)
+        return self._result(t0, claim=False)
+
+    def _update_realtime(self, p: Processed, t0: float) -> TrackResult:
+        w = self._worker
+        if self._phase == REINIT:
+            w.log_frame(self._frame, p.gray)
+            done = w.take_reinit()
+            if done is not None:
+                outcome, track, frame_at, gray_at = done
+                self._record(outcome)
+                if outcome.accepted:
+                    # bring the worker's AC (tracked up to frame_at) forward to this frame
+                    self._track = track
+                    self._prev = Processed(color=p.color, gray=gray_at)
+                    self._reinit_count += 1
+                    self.buffer.offer_reinit(outcome.template)
+                    w.clear_log()
+                    if frame_at == self._frame or self._step(p):
+                        self._phase = TRACKING
+                        self._prev = p
+                        return self._result(t0, claim=True)
+                    self._track = None
+            # still re-initializing (or the adopted AC failed at once): newest frame wins
+            if not w.reinit_busy():
+                self._submit_reinit(p)
+            self._prev = p
+            return self._result(t0, claim=False)
+
+        for template, live in w.take_templates():
+            self.buffer.offer_tracking(template, live)
+        if self._step(p):
+            self._phase = TRACKING
+            self._maybe_offer_template(p, synchronous=False)
+            self._prev = p
+            return self._result(t0, claim=True)
+        self._phase = REINIT
+        self._track = None
+        self._submit_reinit(p)
+        self._prev = p
+        return self._result(t0, claim=False)
+
+    # ---------------------------------------------------------------------------- tracking
+    def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float) -> None:
+        pts = np.asarray(points, np.float32).reshape(-1, 2)
+        if len(pts) > self.config.max_trackers:
+            pts = pts[:self.config.max_trackers]
+        self._track = _Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(),
+                             n_started=len(pts), ref_anchor=pts.mean(axis=0), polygon=polygon.copy(),
+                             reliability=reliability)
+        self._last_area = geometry.polygon_area(polygon)
+
+    def _step(self, p: Processed) -> bool:
+        """One Lucas-Kanade + homography step from the previous frame; False on tracking failure."""
+        tr, cfg = self._track, self.config
+        if tr is None or self._force:
+            self._force = False
+            return False
+        prev_pts = tr.points.reshape(-1, 1, 2)
+        nxt, status, _ = cv2.calcOpticalFlowPyrLK(self._prev.gray, p.gray, prev_pts, None, **self._lk)
+        alive = status.reshape(-1) == 1
+        if cfg.lk_fb_threshold > 0 and alive.any():
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(p.gray, self._prev.gray, nxt, None, **self._lk)
+            fb = np.linalg.norm(back.reshape(-1, 2) - prev_pts.reshape(-1, 2), axis=1)
+            alive &= (st2.reshape(-1) == 1) & (fb < cfg.lk_fb_threshold)
+        tr.points, tr.ref_points = nxt.reshape(-1, 2)[alive], tr.ref_points[alive]
+        live = len(tr.points)
+        if live < max(cfg.min_trackers, cfg.min_homography_points) or live < cfg.min_live_fraction * tr.n_started:
+            return False
+        h, inliers = cv2.findHomography(tr.ref_points, tr.points, cv2.RANSAC, cfg.ransac_threshold)
+        if h is None or not geometry.is_plausible_quad_warp(h, tr.ref_polygon, cfg.max_area_change):
+            return False
+        tr.polygon = geometry.transform_points(h, tr.ref_polygon)
+        area = geometry.polygon_area(tr.polygon)
+        # trackers piled on one side: their mean has left where the started trackers' mean went
+        anchor = geometry.transform_points(h, tr.ref_anchor[None])[0]
+        w, hgt = p.size
+        delta = cfg.delta_area_factor * np.sqrt(area) + cfg.delta_frame_factor * np.hypot(w, hgt)
+        if np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta:
+            return False
+        self._last_area = area
+        if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
+            self._replenish(p, h)
+        return True
+
+    def _replenish(self, p: Processed, h: np.ndarray) -> None:
+        """Adds corner trackers inside the current AC; their reference positions via H^-1."""
+        tr, cfg = self._track, self.config
+        mask = geometry.polygon_mask(tr.polygon, p.gray.shape)
+        for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
+            cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
+        want = max(0, min(cfg.max_trackers, tr.n_started) - len(tr.points))
+        if want < 4:
+            return
+        corners = corner_points(p.gray, mask, want)
+        if len(corners) == 0:
+            return
+        try:
+            ref = geometry.transform_points(np.linalg.inv(h), corners).astype(np.float32)
+        except np.linalg.LinAlgError:
+            return
+        tr.points = np.vstack([tr.points, corners])
+        tr.ref_points = np.vstack([tr.ref_points, ref])
+        tr.n_started = len(tr.points)
+        tr.ref_anchor = tr.ref_points.mean(axis=0)
+
+    def _adopt(self, outcome: ReinitOutcome, p: Processed) -> None:
+        """Thesis mode: the re-initialized AC becomes the tracked one, and enters the buffer."""
+        self._reinit_count += 1
+        self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability)
+        self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
+                                               "reinit", self.config, outcome.reliability))
+        self._phase = TRACKING
+
+    def _record(self, outcome: ReinitOutcome) -> None:
+        self.last_reinit = outcome
+        self.reinit_history.append(outcome)
+        del self.reinit_history[:-1000]  # bounded: a tracker runs for hours
+
+    def _submit_reinit(self, p: Processed) -> None:
+        ensure_edges(p, self.config)
+        self._worker.submit_reinit(self._frame, p, self.buffer.templates(), self._last_area)
+
+    def _maybe_offer_template(self, p: Processed, synchronous: bool) -> None:
+        tr, cfg = self._track, self.config
+        if self._frame % cfg.buffer_interval != 0:
+            return
+        live = len(tr.points) / max(1, tr.n_started)
+        if live <= cfg.buffer_latest_live:
+            return
+        if synchronous:
+            t = template_from_frame(self._detector, p, tr.polygon, self._frame, cfg)
+            if t is not None:
+                self.buffer.offer_tracking(t, live)
+        else:
+            self._worker.submit_template(self._frame, p, tr.polygon.copy(), live)
+
+    def _result(self, t0: float, claim: bool) -> TrackResult:
+        tr = self._track
+        has = claim and tr is not None
+        s = self.config.scale
+        return TrackResult(
+            polygon=tr.polygon / s if has else None,
+            phase=self._phase,
+            reliability=tr.reliability if has else None,
+            tracker_reliability=(len(tr.points) / max(1, tr.n_started)) if has else None,
+            trackers=len(tr.points) if tr is not None else 0,
+            ms=(time.perf_counter() - t0) * 1000.0,
+            frame=self._frame,
+            reinit_count=self._reinit_count,
+        )
+
+
+def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
+    """Shi-Tomasi corners inside ``mask``: trackers where edge features are scarce."""
+    corners = cv2.goodFeaturesToTrack(gray, n, 0.01, 5, mask=mask) if n > 0 else None
+    return np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2).astype(np.float32)
+
+
+def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
+                        config: TrackerConfig) -> Optional[Template]:
+    """A tracking frame's template: features on the enhanced edges inside the AC."""
+    ensure_edges(p, config)
+    features = detect(detector, p.edges, geometry.polygon_mask(polygon, p.gray.shape),
+                      config.max_template_features)
+    if len(features) < config.min_trackers:
+        return None
+    return make_template(features, polygon, frame, "tracking", config)
+
+
+class _Worker:
+    """The realtime mode's background thread: re-initialization and template extraction.
+
+    Work is handed over as "latest wins" slots (a stale request is replaced, never queued), and
+    results are picked up by the tracker's thread, which alone mutates the model buffer.
+    """
+
+    def __init__(self, config: TrackerConfig):
+        self.config = config
+        self._cv = threading.Condition()
+        self._reinit_job = None
+        self._template_job = None
+        self._reinit_running = False
+        self._reinit_done = None
+        self._templates_done = []
+        self._log: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=_MAX_LOG)
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="softtrack-reinit", daemon=True)
+        self._thread.start()
+
+    # -- called from the tracker's thread
+    def submit_reinit(self, frame, p, templates, area):
+        with self._cv:
+            self._log.clear()
+            self._log.append((frame, p.gray))
+            self._reinit_job = (frame, p, list(templates), area)
+            self._reinit_running = True
+            self._cv.notify()
+
+    def submit_template(self, frame, p, polygon, live):
+        with self._cv:
+            self._template_job = (frame, p, polygon, live)
+            self._cv.notify()
+
+    def log_frame(self, frame, gray):
+        with self._cv:
+            self._log.append((frame, gray))
+
+    def clear_log(self):
+        with self._cv:
+            self._log.clear()
+
+    def reinit_busy(self) -> bool:
+        with self._cv:
+            return self._reinit_running
+
+    def take_reinit(self):
+        with self._cv:
+            done, self._reinit_done = self._reinit_done, None
+            return done
+
+    def take_templates(self):
+        with self._cv:
+            done, self._templates_done = self._templates_done, []
+            return done
+
+    def stop(self):
+        with self._cv:
+            self._stopped = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)
+
+    # -- the worker thread
+    def _run(self):
+        cfg = self.config
+        detector = make_detector(cfg)
+        lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
+        while True:
+            with self._cv:
+                while not self._stopped and self._reinit_job is None and self._template_job is None:
+                    self._cv.wait()
+                if self._stopped:
+                    return
+                if self._reinit_job is not None:
+                    job, kind = self._reinit_job, "reinit"
+                    self._reinit_job = None
+                else:
+                    job, kind = self._template_job, "template"
+                    self._template_job = None
+            try:
+                if kind == "reinit":
+                    self._do_reinit(job, detector, lk)
+                else:
+                    frame, p, polygon, live = job
+                    t = template_from_frame(detector, p, polygon, frame, cfg)
+                    if t is not None:
+                        with self._cv:
+                            self._templates_done.append((t, live))
+            except Exception as exc:  # a worker must never die silently: report as a failed reinit
+                if kind == "reinit":
+                    with self._cv:
+                        self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
+                        self._reinit_running = self._reinit_job is not None
+
+    def _do_reinit(self, job, detector, lk):
+        t0 = time.perf_counter()
+        frame, p, templates, area = job
+        cfg = self.config
+        features = detect(detector, p.edges, None, cfg.max_frame_features)
+        outcome = reinitialize(p, features, templates, area, cfg)
+        track, frame_at, gray_at = None, frame, p.gray
+        if outcome.accepted:
+            outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,
+                                             "reinit", cfg, outcome.reliability)
+            pts = outcome.tracker_points.astype(np.float32)[:cfg.max_trackers]
+            track = _Track(ref_points=pts.copy(), ref_polygon=outcome.polygon.copy(), points=pts.copy(),
+                           n_started=len(pts), ref_anchor=pts.mean(axis=0),
+                           polygon=outcome.polygon.copy(), reliability=outcome.reliability)
+            # catch up: follow the trackers through the frames logged since `frame`
+            while True:
+                with self._cv:
+                    newer = [(i, g) for i, g in self._log if i > frame_at]
+                    if not newer or self._reinit_job is not None:
+                        break
+                i, g = newer[0]
+                nxt, st, _ = cv2.calcOpticalFlowPyrLK(gray_at, g, track.points.reshape(-1, 1, 2), None, **lk)
+                ok = st.reshape(-1) == 1
+                track.points, track.ref_points = nxt.reshape(-1, 2)[ok], track.ref_points[ok]
+                frame_at, gray_at = i, g
+                if len(track.points) < cfg.min_homography_points:
+                    outcome = ReinitOutcome(None, outcome.reliability, "lost while catching up")
+                    track = None
+                    break
+            if track is not None:
+                h, _ = cv2.findHomography(track.ref_points, track.points, cv2.RANSAC, cfg.ransac_threshold)
+                if h is None:
+                    outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up homography failed"), None
+                else:
+                    track.polygon = geometry.transform_points(h, track.ref_polygon)
+        outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, frame
+        with self._cv:
+            if self._reinit_job is None:  # a newer request supersedes this result
+                self._reinit_done = (outcome, track, frame_at, gray_at)
+                self._reinit_running = False

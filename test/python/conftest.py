@@ -1,0 +1,36 @@
+"""Shared fixtures: real tissue frames from ../shared/data under known motion."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from softtrack.synthetic import Motion, data_dir, make_sequence
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def pytest_configure(config):
+    if not (data_dir() / "surgt_stereo" / "left" / "0000.png").exists():
+        raise pytest.UsageError(f"shared data not found at {data_dir()} (set SOFTTRACK_DATA)")
+
+
+@pytest.fixture(scope="session")
+def panning_sequence():
+    """60 frames 1280x720 of a real in-vivo frame under a smooth known pan/rotation/zoom."""
+    return make_sequence(60, Motion(pan=(2.5, 1.2)))
+
+
+@pytest.fixture(scope="session")
+def blackout_sequence():
+    """Frames 25-29 black, and the view jumps by (45, 25) px when it comes back."""
+    return make_sequence(70, Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0)]), blackouts=[(25, 30)])
+
+
+def run_cli(*args, cwd=None):
+    """`python -m softtrack ARGS` with the venv's python, as a user would run it."""
+    return subprocess.run([sys.executable, "-m", "softtrack", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)

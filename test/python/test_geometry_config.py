@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+
+from softtrack import geometry
+from softtrack.config import THESIS_OVERRIDES, TrackerConfig
+
+SQUARE = [[10, 10], [50, 10], [50, 50], [10, 50]]
+
+
+def test_jaccard_of_half_shifted_squares_is_one_third():
+    a = np.array([[0, 0], [100, 0], [100, 100], [0, 100]], float)
+    assert geometry.polygon_jaccard(a, a + [50, 0]) == pytest.approx(1 / 3, abs=0.01)
+    assert geometry.polygon_jaccard(a, a) == pytest.approx(1.0)
+    assert geometry.polygon_jaccard(a, a + [200, 0]) == 0.0
+
+
+def test_area_and_centroid():
+    sq = np.array(SQUARE, float)
+    assert geometry.polygon_area(sq) == 1600
+    assert np.allclose(geometry.polygon_centroid(sq), [30, 30])
+
+
+@pytest.mark.parametrize("points, message", [
+    ([[1, 1], [5, 5]], "at least 3"),
+    ([[1, 1], [5, 5], [9, 9]], "zero area"),
+    ([[10, 10], [60, 50], [60, 10], [10, 40]], "self-intersecting"),
+    ([[10, 10], [500, 10], [10, 50]], "outside"),
+    ([[10, 10], [float("nan"), 10], [10, 50]], "non-finite"),
+    ("not a polygon", "list of"),
+    ([[1, 2, 3]], "list of"),
+])
+def test_bad_polygons_are_refused_with_the_reason(points, message):
+    with pytest.raises(geometry.PolygonError, match=message):
+        geometry.validate_polygon(points, (100, 100))
+
+
+def test_duplicate_clicks_are_dropped_and_good_polygon_passes():
+    poly = geometry.validate_polygon([[10, 10], [50, 10], [50, 10], [50, 50], [10, 50]], (100, 100))
+    assert len(poly) == 4
+
+
+def test_too_many_vertices_are_refused():
+    t = np.linspace(0, 2 * np.pi, 2001)[:-1]
+    circle = np.stack([50 + 40 * np.cos(t), 50 + 40 * np.sin(t)], 1)
+    with pytest.raises(geometry.PolygonError, match="at most"):
+        geometry.validate_polygon(circle, (100, 100), max_vertices=1000)
+
+
+def test_implausible_warps_are_rejected():
+    sq = np.array(SQUARE, float)
+    assert geometry.is_plausible_quad_warp(np.eye(3), sq, 3.0)
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    assert not geometry.is_plausible_quad_warp(mirror, sq, 3.0)
+    assert not geometry.is_plausible_quad_warp(np.diag([5.0, 5.0, 1.0]), sq, 3.0)
+    fold = np.array([[1, 0, 0], [0, 1, 0], [-0.05, 0, 1.0]])  # line at infinity through the square
+    assert not geometry.is_plausible_quad_warp(fold, sq, 3.0)
+
+
+def test_presets_carry_the_thesis_values():
+    thesis = TrackerConfig.preset("thesis")
+    for key, value in THESIS_OVERRIDES.items():
+        assert getattr(thesis, key) == value
+    realtime = TrackerConfig.preset("realtime")
+    assert realtime.mode == "realtime" and realtime.ransac_threshold != 25.0
+    # the thesis's shared parameters are the same in both
+    for key in ("scale", "clahe_clip_limit", "gamma", "lk_window", "lk_levels", "min_live_fraction",
+                "chan_vese_lambda1", "chan_vese_lambda2", "reliability_accept", "reliability_green"):
+        assert getattr(thesis, key) == getattr(realtime, key)
+    assert (realtime.scale, realtime.lk_window, realtime.lk_levels) == (0.5, 31, 4)
+
+
+def test_config_from_ros_style_mapping():
+    c = TrackerConfig.from_mapping({"mode": "thesis", "scale": 1, "max_trackers": 100})
+    assert c.mode == "thesis" and c.scale == 1.0 and isinstance(c.scale, float)
+    assert c.detector == "kaze"  # from the preset
+    with pytest.raises(ValueError, match="unknown tracker parameter"):
+        TrackerConfig.from_mapping({"scal": 0.5})
+    with pytest.raises(ValueError, match="must be a int"):
+        TrackerConfig.from_mapping({"max_trackers": "many"})
+    with pytest.raises(ValueError, match="mode"):
+        TrackerConfig.preset("fast")
+    with pytest.raises(ValueError):
+        TrackerConfig(scale=3.0)

@@ -1,0 +1,84 @@
+import cv2
+import numpy as np
+import pytest
+
+from softtrack.config import TrackerConfig
+from softtrack.features import FeatureSet, detect, make_detector
+from softtrack.model_buffer import ModelBuffer, make_template
+from softtrack.preprocess import enhanced_edges, preprocess
+from softtrack.synthetic import tissue_image
+
+CFG = TrackerConfig()
+
+
+def test_preprocess_halves_and_equalizes_a_real_frame():
+    frame = tissue_image()
+    p = preprocess(frame, CFG, with_edges=True)
+    assert p.gray.shape == (frame.shape[0] // 2, frame.shape[1] // 2) and p.gray.dtype == np.uint8
+    # histogram equalization spreads the gray levels over the full range
+    assert p.gray.min() <= 5 and p.gray.max() >= 250
+    # enhanced edges are the gray image on the Canny mask, zero elsewhere
+    on = p.edges > 0
+    assert 0.01 < on.mean() < 0.5
+    assert np.array_equal(p.edges[on], p.gray[on])
+
+
+def test_canny_thresholds_are_relative_to_the_strongest_gradient():
+    img = np.zeros((100, 100), np.uint8)
+    img[:, 50:] = 200
+    img[40:60, 70:80] = 205  # a weak step: 5/200 of the strong one, below the low threshold
+    edges = enhanced_edges(img, 0.0313, 0.0783)
+    cols = np.nonzero(edges.any(axis=0))[0]
+    assert set(cols) <= {48, 49, 50, 51}  # only the strong step
+    assert not edges[:, 65:85].any()
+    # scaling the image does not change which edges are found
+    assert np.array_equal(edges > 0, enhanced_edges((img // 2), 0.0313, 0.0783) > 0)
+
+
+def test_features_only_inside_the_mask():
+    p = preprocess(tissue_image(), CFG, with_edges=True)
+    mask = np.zeros_like(p.gray)
+    mask[100:250, 200:400] = 255
+    fs = detect(make_detector(CFG), p.edges, mask)
+    assert len(fs) > 20
+    assert np.all((fs.points[:, 0] >= 199) & (fs.points[:, 0] <= 400))
+    assert np.all((fs.points[:, 1] >= 99) & (fs.points[:, 1] <= 250))
+    top = fs.strongest(10)
+    assert len(top) == 10 and top.responses.min() >= np.sort(fs.responses)[-10]
+
+
+def _template(n, response, frame):
+    fs = FeatureSet(np.zeros((n, 2), np.float32), np.full(n, response, np.float32),
+                    np.zeros((n, 61), np.uint8))
+    return make_template(fs, np.array([[0, 0], [1, 0], [0, 1]], float), frame, "tracking", CFG)
+
+
+def test_model_buffer_groups_and_replacement_rules():
+    buf = ModelBuffer(CFG)
+    assert buf.capacity == 13
+    buf.set_surgeon(_template(50, 1.0, 0))
+    # a frame with 70 % live trackers may only enter "latest"
+    assert buf.offer_tracking(_template(500, 9.0, 1), 0.70) == ["latest"]
+    # at 80 %: strongest response and latest, not most features
+    assert buf.offer_tracking(_template(500, 9.0, 2), 0.80) == ["strongest_response", "latest"]
+    # at 90 %: every group
+    assert set(buf.offer_tracking(_template(100, 2.0, 3), 0.90)) == {
+        "most_features", "strongest_response", "latest"}
+    # at 65 % exactly: none ("more than 65 %")
+    assert buf.offer_tracking(_template(999, 99.0, 4), 0.65) == []
+    for f in range(5, 8):
+        buf.offer_tracking(_template(200 + f, 1.0, f), 0.9)
+    groups = buf.groups()
+    assert [t.frame for t in groups["latest"]] == [5, 6, 7]  # the 3 latest
+    assert sorted(t.n_features for t in groups["most_features"]) == [205, 206, 207]  # 100 replaced
+    assert sorted(t.frame for t in groups["strongest_response"]) == [2, 3, 5]  # a tie does not replace
+    assert groups["surgeon"][0].frame == 0  # never replaced
+    # re-initializations: the 3 most reliable
+    for f, rel in zip(range(10, 15), (0.7, 0.9, 0.65, 0.95, 0.8)):
+        t = make_template(_template(60, 1, f).features, np.eye(3)[:, :2], f, "reinit", CFG, rel)
+        buf.offer_reinit(t)
+    assert sorted(t.reliability for t in buf.groups()["best_reinit"]) == [0.8, 0.9, 0.95]
+    assert len(buf) <= 13
+    # a new surgeon definition empties the buffer
+    buf.set_surgeon(_template(50, 1.0, 20))
+    assert len(buf) == 1

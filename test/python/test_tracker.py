@@ -1,0 +1,171 @@
+"""The tracker on real tissue under a known motion: every claimed polygon is checked against the truth."""
+
+import time
+
+import numpy as np
+import pytest
+
+from softtrack import reinit
+from softtrack.config import TrackerConfig
+from softtrack.geometry import polygon_centroid, polygon_jaccard, polygon_mask
+from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker
+
+
+def run(seq, mode, pace=0.0):
+    tr = Tracker(TrackerConfig.preset(mode))
+    results = [tr.init(seq.frames[0], seq.polygon)]
+    for f in seq.frames[1:]:
+        if pace:
+            time.sleep(pace)
+        results.append(tr.update(f))
+    tr.close()
+    return tr, results
+
+
+@pytest.mark.parametrize("mode", ["realtime", "thesis"])
+def test_tracks_a_known_homography_with_jaccard_above_0_9(panning_sequence, mode):
+    seq = panning_sequence
+    tr, results = run(seq, mode)
+    assert results[0].phase == INIT
+    claimed = [(r, t) for r, t in zip(results, seq.truth) if r.polygon is not None]
+    assert len(claimed) >= 0.95 * len(results)
+    jac = [polygon_jaccard(r.polygon, t) for r, t in claimed]
+    assert min(jac) >= 0.9, f"worst Jaccard {min(jac):.3f}"
+    assert all(r.phase in (INIT, TRACKING) for r, _ in claimed)
+    assert all(r.trackers > 0 and 0 < r.tracker_reliability <= 1 for r, _ in claimed)
+
+
+@pytest.mark.parametrize("mode", ["realtime", "thesis"])
+def test_blackout_triggers_reinit_and_claims_nothing(blackout_sequence, mode):
+    seq = blackout_sequence
+    tr, results = run(seq, mode, pace=0.02 if mode == "realtime" else 0.0)
+    dark = [r for r, b in zip(results, seq.blackout) if b]
+    assert dark and all(r.phase == REINIT and r.polygon is None for r in dark)
+    assert all(r.reliability is None and r.tracker_reliability is None for r in dark)
+    assert len(tr.reinit_history) >= 1
+
+
+def test_realtime_refinds_the_region_at_its_shifted_place(blackout_sequence):
+    seq = blackout_sequence
+    tr, results = run(seq, "realtime", pace=0.03)
+    after = [(i, r) for i, r in enumerate(results) if i >= 30 and r.polygon is not None]
+    assert after, "never re-found"
+    first = after[0][0]
+    assert first <= 36, f"re-found only at frame {first}"
+    # the first claimed polygon was brought forward to its own frame, not left at the frame the
+    # re-initialization started on (the pan keeps moving the tissue meanwhile)
+    jac = [polygon_jaccard(r.polygon, seq.truth[i]) for i, r in after]
+    assert min(jac) >= 0.85, f"worst Jaccard after re-initialization {min(jac):.3f}"
+    # the jump is real: the old place would score much worse
+    assert polygon_jaccard(results[24].polygon, seq.truth[first]) < jac[0] - 0.1
+    assert results[-1].reinit_count >= 1
+    assert tr.reinit_history[-1].accepted and tr.reinit_history[-1].reliability >= 0.6
+
+
+def test_realtime_update_never_waits_for_the_reinit(blackout_sequence):
+    """While the worker is busy, update() returns with phase reinit: frames are not held back."""
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    tr.init(seq.frames[0], seq.polygon)
+    for f in seq.frames[1:25]:
+        tr.update(f)
+    r = tr.update(seq.frames[25])  # the first black frame fails tracking and starts the worker
+    assert r.phase == REINIT
+    busy_returns = 0
+    for f in seq.frames[26:40]:
+        r = tr.update(f)
+        busy_returns += tr._worker.reinit_busy() and r.phase == REINIT
+    tr.close()
+    assert busy_returns >= 1
+
+
+def test_thesis_mode_reinitializes_synchronously(blackout_sequence):
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("thesis"))
+    tr.init(seq.frames[0], seq.polygon)
+    for f in seq.frames[1:30]:
+        tr.update(f)
+    before = len(tr.reinit_history)
+    r = tr.update(seq.frames[30])  # first frame after the black-out: one attempt inside update()
+    assert len(tr.reinit_history) == before + 1
+    found = [tr.update(f) for f in seq.frames[31:]]
+    claimed = [(i, x) for i, x in enumerate([r] + found, 30) if x.polygon is not None]
+    assert claimed, "thesis mode never re-found the region"
+    i, x = claimed[0]
+    # the Chan-Vese contour is not the drawn shape, but it sits on the region
+    dist = np.linalg.norm(polygon_centroid(x.polygon) - polygon_centroid(seq.truth[i]))
+    assert dist < 60, f"re-found {dist:.0f} px away"
+
+
+def test_force_reinit_is_the_surgeons_switch(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    tr.init(seq.frames[0], seq.polygon)
+    assert tr.update(seq.frames[1]).phase == TRACKING
+    tr.force_reinit()
+    assert tr.update(seq.frames[2]).phase == REINIT
+    got = None
+    for i in range(3, 40):
+        time.sleep(0.03)
+        r = tr.update(seq.frames[i])
+        if r.polygon is not None:
+            got = (i, r)
+            break
+    tr.close()
+    assert got is not None
+    assert polygon_jaccard(got[1].polygon, seq.truth[got[0]]) >= 0.85
+
+
+def test_bad_frames_are_refused_with_a_reason(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("thesis"))
+    with pytest.raises(RuntimeError):
+        tr.update(seq.frames[0])
+    with pytest.raises(FrameError, match="3-channel"):
+        tr.init(seq.frames[0][:, :, 0], seq.polygon)
+    tr.init(seq.frames[0], seq.polygon)
+    with pytest.raises(FrameError, match="size changed"):
+        tr.update(seq.frames[1][:-10])
+    with pytest.raises(FrameError, match="dtype"):
+        tr.update(seq.frames[1].astype(np.float32))
+    with pytest.raises(FrameError, match="empty"):
+        tr.update(np.zeros((0, 0, 3), np.uint8))
+    # the tracker is still usable after refused frames
+    assert tr.update(seq.frames[1]).polygon is not None
+
+
+def test_dbscan_parameters_follow_frame_and_ac_size():
+    cfg = TrackerConfig()
+    eps, n = reinit.dbscan_parameters((640, 360), cfg.dbscan_reference_area, 13, cfg)
+    assert eps == pytest.approx(25.0, rel=0.01) and n == 35
+    eps2, n2 = reinit.dbscan_parameters((1280, 720), cfg.dbscan_reference_area * 4, 13, cfg)
+    assert eps2 == pytest.approx(100.0, rel=0.01) and n2 == 70
+    _, n3 = reinit.dbscan_parameters((640, 360), cfg.dbscan_reference_area, 1, cfg)
+    assert n3 == cfg.dbscan_min_samples_floor
+
+
+def test_largest_cluster_and_reliability_index():
+    rng = np.random.default_rng(1)
+    big = rng.normal([100, 100], 5, (60, 2))
+    small = rng.normal([300, 50], 5, (40, 2))
+    noise = rng.uniform(0, 400, (30, 2))
+    pts = np.vstack([big, small, noise])
+    sel = reinit.largest_cluster(pts, eps=10, min_samples=10)
+    assert sel[:60].mean() > 0.9 and sel[60:100].sum() == 0
+    # reliability of a clean disk: Jaccard(opened, eroded) = ((r - e) / r)^2 roughly
+    cfg = TrackerConfig()
+    yy, xx = np.mgrid[:200, :200]
+    disk = (((xx - 100) ** 2 + (yy - 100) ** 2) <= 50 ** 2).astype(np.uint8) * 255
+    mask, rel = reinit.refine_and_score(disk, cfg)
+    assert rel == pytest.approx(((50 - cfg.erosion_radius) / 50) ** 2, abs=0.02)
+    # a ragged mask (thin spokes) scores much lower than the accept threshold
+    ragged = np.zeros((200, 200), np.uint8)
+    ragged[::6, :] = 255
+    ragged[:, ::6] = 255
+    assert reinit.refine_and_score(ragged, cfg)[1] < cfg.reliability_accept
+
+
+def test_hue_channel_keeps_red_tissue_together():
+    reds = np.array([[[20, 20, 200], [20, 10, 200], [10, 20, 200]]], np.uint8)  # hue ~ 0 and ~ 1
+    hue = reinit.hue_channel(reds)
+    assert np.ptp(hue) < 0.1
