@@ -10,9 +10,14 @@ set(CMAKE_CXX_STANDARD_REQUIRED ON)
 find_package(catkin REQUIRED COMPONENTS
   roscpp rospy std_msgs std_srvs sensor_msgs geometry_msgs visualization_msgs diagnostic_msgs
   message_generation
+  nodelet pluginlib cv_bridge image_transport image_geometry message_filters pcl_conversions
+  dynamic_reconfigure diagnostic_updater stereo_msgs
 )
 
 catkin_python_setup()
+
+# dynamic_reconfigure must be generated before catkin_package().
+generate_dynamic_reconfigure_options(cfg/DenseCloud.cfg)
 
 # ---- messages and services (ROS integration) ---------------------------------------------------
 # (added by the ROS-integration work)
@@ -23,7 +28,29 @@ catkin_package(
 )
 
 # ---- C++ nodelets (dense stereo cloud, constraint cloud) ---------------------------------------
-# (added by the dense-cloud work)
+# One library for every softtrack nodelet (nodelet_plugins.xml); the ROS-free stereo core
+# (disparity_to_cloud) is its own small library so that gtests and tools link it without ROS.
+find_package(OpenCV REQUIRED COMPONENTS core imgproc calib3d imgcodecs)
+find_package(PCL 1.10 REQUIRED COMPONENTS common)
+include_directories(include ${catkin_INCLUDE_DIRS} ${OpenCV_INCLUDE_DIRS})
+
+add_library(softtrack_stereo_core src/nodelets/disparity_to_cloud.cpp)
+target_link_libraries(softtrack_stereo_core ${OpenCV_LIBRARIES})
+
+add_library(softtrack_nodelets src/nodelets/dense_cloud_nodelet.cpp)
+add_dependencies(softtrack_nodelets ${PROJECT_NAME}_gencfg ${catkin_EXPORTED_TARGETS})
+target_link_libraries(softtrack_nodelets softtrack_stereo_core ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+
+# Disparity/depth of one rectified pair through the same core (accuracy evaluation, docs/dense_cloud.md).
+add_executable(softtrack_stereo_eval src/nodelets/stereo_eval_main.cpp)
+target_link_libraries(softtrack_stereo_eval softtrack_stereo_core ${OpenCV_LIBRARIES})
+
+install(TARGETS softtrack_stereo_core softtrack_nodelets softtrack_stereo_eval
+  ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
+  LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
+  RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+install(DIRECTORY include/softtrack DESTINATION ${CATKIN_PACKAGE_INCLUDE_DESTINATION})
+install(FILES nodelet_plugins.xml DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
 
 # ---- Python nodes and tools -----------------------------------------------------------------------
 # catkin_install_python also writes devel-space relays whose interpreter is PYTHON_EXECUTABLE
@@ -39,4 +66,14 @@ install(DIRECTORY launch rviz config DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINAT
 if(CATKIN_ENABLE_TESTING)
   find_package(rostest REQUIRED)
   # rostests and gtests are added next to the code they test.
+  # Dense cloud: the stereo core against known geometry and the real SurgT pair; the nodelet on a
+  # synthetic plane and on bad inputs (real master and nodelet manager).
+  catkin_add_gtest(test_disparity_to_cloud test/cpp/test_disparity_to_cloud.cpp)
+  target_include_directories(test_disparity_to_cloud PRIVATE ${PCL_INCLUDE_DIRS})
+  target_link_libraries(test_disparity_to_cloud softtrack_stereo_core ${OpenCV_LIBRARIES})
+  target_compile_definitions(test_disparity_to_cloud PRIVATE
+                             SOFTTRACK_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/dense_cloud_plane.test DEPENDENCIES softtrack_nodelets)
 endif()

@@ -30,6 +30,7 @@
   <depend>image_geometry</depend>
   <depend>dynamic_reconfigure</depend>
   <depend>pcl_conversions</depend>
+  <depend>stereo_msgs</depend>
   <depend>tf2_ros</depend>
 
   <exec_depend>rosbag</exec_depend>

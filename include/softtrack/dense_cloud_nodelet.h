@@ -1,0 +1,108 @@
+// softtrack/DenseCloudNodelet: rectified stereo pair -> organized XYZRGB cloud (see docs/dense_cloud.md).
+#pragma once
+
+#include <atomic>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+
+#include <boost/shared_ptr.hpp>
+#include <diagnostic_updater/diagnostic_updater.h>
+#include <dynamic_reconfigure/server.h>
+#include <image_geometry/stereo_camera_model.h>
+#include <image_transport/image_transport.h>
+#include <image_transport/subscriber_filter.h>
+#include <message_filters/subscriber.h>
+#include <message_filters/sync_policies/approximate_time.h>
+#include <message_filters/sync_policies/exact_time.h>
+#include <message_filters/synchronizer.h>
+#include <nodelet/nodelet.h>
+#include <ros/ros.h>
+#include <sensor_msgs/CameraInfo.h>
+#include <sensor_msgs/Image.h>
+
+#include "softtrack/DenseCloudConfig.h"
+#include "softtrack/disparity_to_cloud.h"
+
+namespace softtrack
+{
+
+class DenseCloudNodelet : public nodelet::Nodelet
+{
+public:
+  DenseCloudNodelet() = default;
+
+private:
+  using Image = sensor_msgs::Image;
+  using CameraInfo = sensor_msgs::CameraInfo;
+  using ApproximatePolicy =
+      message_filters::sync_policies::ApproximateTime<Image, Image, CameraInfo, CameraInfo>;
+  using ExactPolicy = message_filters::sync_policies::ExactTime<Image, Image, CameraInfo, CameraInfo>;
+
+  void onInit() override;
+  /// Subscribe to the inputs while any output has a subscriber, unsubscribe otherwise.
+  void connectCallback();
+  void stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
+                      const sensor_msgs::ImageConstPtr& right_image,
+                      const sensor_msgs::CameraInfoConstPtr& left_info,
+                      const sensor_msgs::CameraInfoConstPtr& right_info);
+  void configCallback(DenseCloudConfig& config, uint32_t level);
+  /// Periodic check that inputs which arrive also form synchronized sets.
+  void checkSynchronization(const ros::WallTimerEvent& event);
+  void diagnose(diagnostic_updater::DiagnosticStatusWrapper& status);
+  /// Count a dropped pair under `reason` and log `detail` (throttled per reason).
+  void drop(const std::string& reason, const std::string& detail, int pairs = 1);
+
+  // Parameters read once at start.
+  bool rectified_input_ = false;
+  bool approximate_sync_ = true;
+  double max_stamp_difference_ = 0.02;
+  int queue_size_ = 5;
+  int sync_queue_size_ = 10;
+  double sync_check_period_ = 5.0;
+
+  // ROS interfaces.
+  std::shared_ptr<image_transport::ImageTransport> image_transport_;
+  image_transport::SubscriberFilter left_image_sub_, right_image_sub_;
+  message_filters::Subscriber<CameraInfo> left_info_sub_, right_info_sub_;
+  std::shared_ptr<message_filters::Synchronizer<ApproximatePolicy>> approximate_sync_filter_;
+  std::shared_ptr<message_filters::Synchronizer<ExactPolicy>> exact_sync_filter_;
+  std::mutex connect_mutex_;
+  std::atomic<bool> subscribed_{ false };
+  ros::Publisher points_pub_, left_info_pub_, disparity_pub_;
+  image_transport::Publisher left_image_pub_;
+  std::shared_ptr<dynamic_reconfigure::Server<DenseCloudConfig>> reconfigure_server_;
+  boost::recursive_mutex reconfigure_mutex_;
+  std::shared_ptr<diagnostic_updater::Updater> updater_;
+  ros::WallTimer sync_timer_, diagnostic_timer_;
+
+  // Matching state, guarded by processing_mutex_ (one pair at a time: OpenCV matchers are not
+  // thread-safe and the remap tables are shared).
+  std::mutex processing_mutex_;
+  std::mutex config_mutex_;
+  MatcherSettings matcher_settings_;
+  int downsampling_factor_ = 2;
+  bool matcher_dirty_ = true;
+  std::unique_ptr<DisparityMatcher> matcher_;
+  sensor_msgs::CameraInfo maps_left_info_, maps_right_info_;
+  int maps_factor_ = 0;
+  RectifyMaps left_maps_, right_maps_;
+
+  // Statistics for diagnostics.
+  std::mutex stats_mutex_;
+  std::atomic<uint64_t> left_images_{ 0 }, right_images_{ 0 }, left_infos_{ 0 }, right_infos_{ 0 };
+  std::atomic<uint64_t> synchronized_sets_{ 0 };
+  uint64_t last_left_images_ = 0, last_right_images_ = 0, last_left_infos_ = 0,
+           last_right_infos_ = 0, last_synchronized_sets_ = 0;
+  uint64_t processed_pairs_ = 0;
+  std::map<std::string, uint64_t> drops_by_reason_;
+  std::string last_drop_;
+  static constexpr double kErrorThrottleSeconds = 5.0;
+  std::mutex log_throttle_mutex_;
+  std::map<std::string, ros::WallTime> last_logged_;
+  double processing_ms_sum_ = 0.0;
+  double last_valid_fraction_ = 0.0;
+};
+
+}  // namespace softtrack

@@ -1,0 +1,519 @@
+// softtrack/DenseCloudNodelet: a stereo pair (raw or rectified) -> organized XYZRGB point cloud in the
+// left optical frame, plus the rectified left image at the cloud's resolution. See docs/dense_cloud.md.
+#include "softtrack/dense_cloud_nodelet.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <sstream>
+
+#include <boost/bind/bind.hpp>
+#include <cv_bridge/cv_bridge.h>
+#include <opencv2/imgproc.hpp>
+#include <pluginlib/class_list_macros.hpp>
+#include <sensor_msgs/PointCloud2.h>
+#include <sensor_msgs/image_encodings.h>
+#include <sensor_msgs/point_cloud2_iterator.h>
+#include <stereo_msgs/DisparityImage.h>
+
+namespace softtrack
+{
+
+namespace
+{
+namespace enc = sensor_msgs::image_encodings;
+
+/// Colour order of a supported input encoding; false if the encoding is not supported.
+bool colorOrderOf(const std::string& encoding, ColorOrder& order)
+{
+  if (encoding == enc::BGR8)
+    order = ColorOrder::BGR;
+  else if (encoding == enc::RGB8)
+    order = ColorOrder::RGB;
+  else if (encoding == enc::MONO8)
+    order = ColorOrder::MONO;
+  else
+    return false;
+  return true;
+}
+
+/// Grey version of an 8-bit image in `order` (no copy for mono8).
+cv::Mat toGray(const cv::Mat& image, ColorOrder order)
+{
+  if (order == ColorOrder::MONO)
+    return image;
+  cv::Mat gray;
+  cv::cvtColor(image, gray, order == ColorOrder::BGR ? cv::COLOR_BGR2GRAY : cv::COLOR_RGB2GRAY);
+  return gray;
+}
+
+/// True if two camera_info messages describe the same calibration and image size.
+bool sameCalibration(const sensor_msgs::CameraInfo& a, const sensor_msgs::CameraInfo& b)
+{
+  return a.width == b.width && a.height == b.height && a.D == b.D && a.K == b.K && a.R == b.R &&
+         a.P == b.P && a.binning_x == b.binning_x && a.binning_y == b.binning_y &&
+         a.roi.x_offset == b.roi.x_offset && a.roi.y_offset == b.roi.y_offset &&
+         a.roi.width == b.roi.width && a.roi.height == b.roi.height;
+}
+
+/// Camera info of the published rectified, downsampled left image.
+sensor_msgs::CameraInfoPtr workingCameraInfo(const std_msgs::Header& header, const cv::Size& size,
+                                             const cv::Matx34d& projection)
+{
+  sensor_msgs::CameraInfoPtr info = boost::make_shared<sensor_msgs::CameraInfo>();
+  info->header = header;
+  info->width = size.width;
+  info->height = size.height;
+  info->distortion_model = "plumb_bob";
+  info->D.assign(5, 0.0);
+  for (int row = 0; row < 3; ++row)
+    for (int col = 0; col < 3; ++col)
+      info->K[3 * row + col] = projection(row, col);
+  info->R = { 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0 };
+  for (int row = 0; row < 3; ++row)
+    for (int col = 0; col < 4; ++col)
+      info->P[4 * row + col] = projection(row, col);
+  return info;
+}
+
+/// An empty image message of `size` and `encoding`, and a cv::Mat header over its buffer.
+sensor_msgs::ImagePtr allocateImage(const std_msgs::Header& header, const cv::Size& size,
+                                    const std::string& encoding, cv::Mat& view)
+{
+  sensor_msgs::ImagePtr image = boost::make_shared<sensor_msgs::Image>();
+  image->header = header;
+  image->width = size.width;
+  image->height = size.height;
+  image->encoding = encoding;
+  const int channels = enc::numChannels(encoding);
+  image->step = size.width * channels;
+  image->data.resize(static_cast<std::size_t>(image->step) * size.height);
+  view = cv::Mat(size, CV_8UC(channels), image->data.data(), image->step);
+  return image;
+}
+}  // namespace
+
+void DenseCloudNodelet::onInit()
+{
+  ros::NodeHandle& nh = getNodeHandle();
+  ros::NodeHandle& private_nh = getPrivateNodeHandle();
+
+  private_nh.param("rectified", rectified_input_, false);
+  private_nh.param("approximate_sync", approximate_sync_, true);
+  private_nh.param("max_stamp_difference", max_stamp_difference_, 0.02);
+  private_nh.param("queue_size", queue_size_, 5);
+  private_nh.param("sync_queue_size", sync_queue_size_, 10);
+  private_nh.param("sync_check_period", sync_check_period_, 5.0);
+  queue_size_ = std::max(1, queue_size_);
+  sync_queue_size_ = std::max(1, sync_queue_size_);
+  sync_check_period_ = std::max(0.1, sync_check_period_);
+
+  image_transport_ = std::make_shared<image_transport::ImageTransport>(nh);
+
+  using boost::placeholders::_1;
+  using boost::placeholders::_2;
+  using boost::placeholders::_3;
+  using boost::placeholders::_4;
+  if (approximate_sync_)
+  {
+    approximate_sync_filter_ = std::make_shared<message_filters::Synchronizer<ApproximatePolicy>>(
+        ApproximatePolicy(sync_queue_size_), left_image_sub_, right_image_sub_, left_info_sub_,
+        right_info_sub_);
+    approximate_sync_filter_->registerCallback(
+        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
+  }
+  else
+  {
+    exact_sync_filter_ = std::make_shared<message_filters::Synchronizer<ExactPolicy>>(
+        ExactPolicy(sync_queue_size_), left_image_sub_, right_image_sub_, left_info_sub_,
+        right_info_sub_);
+    exact_sync_filter_->registerCallback(
+        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
+  }
+  // Per-input counters: they tell which stream is missing when nothing synchronizes.
+  left_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
+      [this](const sensor_msgs::ImageConstPtr&) { ++left_images_; }));
+  right_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
+      [this](const sensor_msgs::ImageConstPtr&) { ++right_images_; }));
+  left_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
+      [this](const sensor_msgs::CameraInfoConstPtr&) { ++left_infos_; }));
+  right_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
+      [this](const sensor_msgs::CameraInfoConstPtr&) { ++right_infos_; }));
+
+  reconfigure_server_ =
+      std::make_shared<dynamic_reconfigure::Server<DenseCloudConfig>>(reconfigure_mutex_, private_nh);
+  reconfigure_server_->setCallback(boost::bind(&DenseCloudNodelet::configCallback, this, _1, _2));
+
+  updater_ = std::make_shared<diagnostic_updater::Updater>(nh, private_nh, getName());
+  updater_->setHardwareID("stereo endoscope");
+  updater_->add("dense cloud", boost::bind(&DenseCloudNodelet::diagnose, this, _1));
+
+  // Advertise under the connect lock: a subscriber may connect before advertise() returns.
+  {
+    std::lock_guard<std::mutex> lock(connect_mutex_);
+    ros::SubscriberStatusCallback connect_cb = boost::bind(&DenseCloudNodelet::connectCallback, this);
+    image_transport::SubscriberStatusCallback image_connect_cb =
+        boost::bind(&DenseCloudNodelet::connectCallback, this);
+    points_pub_ = nh.advertise<sensor_msgs::PointCloud2>("points2", 1, connect_cb, connect_cb);
+    left_image_pub_ =
+        image_transport_->advertise("left/image_rect_color", 1, image_connect_cb, image_connect_cb);
+    left_info_pub_ = nh.advertise<sensor_msgs::CameraInfo>("left/camera_info_rect", 1, connect_cb,
+                                                           connect_cb);
+    disparity_pub_ = nh.advertise<stereo_msgs::DisparityImage>("disparity", 1, connect_cb, connect_cb);
+  }
+
+  sync_timer_ = nh.createWallTimer(ros::WallDuration(sync_check_period_),
+                                   &DenseCloudNodelet::checkSynchronization, this);
+  diagnostic_timer_ = nh.createWallTimer(
+      ros::WallDuration(0.25), [this](const ros::WallTimerEvent&) { updater_->update(); });
+  NODELET_INFO("dense cloud: %s input, %s synchronization",
+               rectified_input_ ? "rectified" : "raw", approximate_sync_ ? "approximate" : "exact");
+}
+
+void DenseCloudNodelet::connectCallback()
+{
+  std::lock_guard<std::mutex> lock(connect_mutex_);
+  const bool wanted = points_pub_.getNumSubscribers() > 0 || left_image_pub_.getNumSubscribers() > 0 ||
+                      left_info_pub_.getNumSubscribers() > 0 ||
+                      disparity_pub_.getNumSubscribers() > 0;
+  if (!wanted && subscribed_)
+  {
+    left_image_sub_.unsubscribe();
+    right_image_sub_.unsubscribe();
+    left_info_sub_.unsubscribe();
+    right_info_sub_.unsubscribe();
+    subscribed_ = false;
+    NODELET_DEBUG("dense cloud: no subscribers, inputs unsubscribed");
+  }
+  else if (wanted && !subscribed_)
+  {
+    ros::NodeHandle& nh = getNodeHandle();
+    const image_transport::TransportHints hints("raw", ros::TransportHints(), getPrivateNodeHandle());
+    left_image_sub_.subscribe(*image_transport_, "left/image_raw", queue_size_, hints);
+    right_image_sub_.subscribe(*image_transport_, "right/image_raw", queue_size_, hints);
+    left_info_sub_.subscribe(nh, "left/camera_info", queue_size_);
+    right_info_sub_.subscribe(nh, "right/camera_info", queue_size_);
+    subscribed_ = true;
+    NODELET_DEBUG("dense cloud: subscribed to inputs");
+  }
+}
+
+void DenseCloudNodelet::configCallback(DenseCloudConfig& config, uint32_t)
+{
+  MatcherSettings settings;
+  settings.algorithm = config.stereo_algorithm == 0 ? MatcherSettings::BM : MatcherSettings::SGBM;
+  settings.sgbm_mode = config.sgbm_mode;
+  settings.min_disparity = config.min_disparity;
+  settings.num_disparities = config.disparity_range;
+  settings.block_size = config.block_size;
+  settings.p1 = config.P1;
+  settings.p2 = config.P2;
+  settings.disp12_max_diff = config.disp12_max_diff;
+  settings.prefilter_cap = config.prefilter_cap;
+  settings.prefilter_size = config.prefilter_size;
+  settings.texture_threshold = config.texture_threshold;
+  settings.uniqueness_ratio = config.uniqueness_ratio;
+  settings.speckle_window_size = config.speckle_size;
+  settings.speckle_range = config.speckle_range;
+  settings = normalizeMatcherSettings(settings);
+  // Show the values actually used (odd block size, multiple of 16, ...).
+  config.disparity_range = settings.num_disparities;
+  config.block_size = settings.block_size;
+  config.prefilter_size = settings.prefilter_size;
+
+  std::lock_guard<std::mutex> lock(config_mutex_);
+  matcher_settings_ = settings;
+  downsampling_factor_ = std::max(1, config.downsampling_factor);
+  matcher_dirty_ = true;
+}
+
+void DenseCloudNodelet::drop(const std::string& reason, const std::string& detail, int pairs)
+{
+  {
+    std::lock_guard<std::mutex> lock(stats_mutex_);
+    drops_by_reason_[reason] += pairs;
+    last_drop_ = reason + ": " + detail;
+  }
+  // NODELET_ERROR_THROTTLE throttles per call site, which would hide a second reason behind the
+  // first: throttle per reason instead.
+  std::lock_guard<std::mutex> lock(log_throttle_mutex_);
+  const ros::WallTime now = ros::WallTime::now();
+  auto it = last_logged_.find(reason);
+  if (it == last_logged_.end() || (now - it->second).toSec() >= kErrorThrottleSeconds)
+  {
+    last_logged_[reason] = now;
+    NODELET_ERROR("dense cloud: pair dropped (%s): %s", reason.c_str(), detail.c_str());
+  }
+}
+
+void DenseCloudNodelet::stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
+                                       const sensor_msgs::ImageConstPtr& right_image,
+                                       const sensor_msgs::CameraInfoConstPtr& left_info,
+                                       const sensor_msgs::CameraInfoConstPtr& right_info)
+{
+  ++synchronized_sets_;
+  const auto start = std::chrono::steady_clock::now();
+
+  // ---- checks: every failure drops the pair with its reason -----------------------------------
+  const double stamp_difference = std::fabs((left_image->header.stamp - right_image->header.stamp).toSec());
+  if (approximate_sync_ && stamp_difference > max_stamp_difference_)
+  {
+    std::ostringstream detail;
+    detail << "left and right image stamps are " << stamp_difference
+           << " s apart (max_stamp_difference " << max_stamp_difference_ << " s)";
+    drop("not synchronized", detail.str());
+    return;
+  }
+  ColorOrder left_order, right_order;
+  if (!colorOrderOf(left_image->encoding, left_order) || !colorOrderOf(right_image->encoding, right_order))
+  {
+    drop("unsupported encoding", "left '" + left_image->encoding + "', right '" + right_image->encoding +
+                                     "' (supported: mono8, bgr8, rgb8)");
+    return;
+  }
+  if (left_image->width != right_image->width || left_image->height != right_image->height ||
+      left_image->width == 0 || left_image->height == 0)
+  {
+    std::ostringstream detail;
+    detail << "left image " << left_image->width << "x" << left_image->height << ", right image "
+           << right_image->width << "x" << right_image->height;
+    drop("image size mismatch", detail.str());
+    return;
+  }
+  image_geometry::StereoCameraModel model;
+  try
+  {
+    model.fromCameraInfo(*left_info, *right_info);
+  }
+  catch (const std::exception& error)
+  {
+    drop("invalid camera_info", error.what());
+    return;
+  }
+  const cv::Size full_size(left_image->width, left_image->height);
+  if (model.left().reducedResolution() != full_size || model.right().reducedResolution() != full_size)
+  {
+    std::ostringstream detail;
+    detail << "images are " << full_size.width << "x" << full_size.height << " but camera_info says left "
+           << model.left().reducedResolution().width << "x" << model.left().reducedResolution().height
+           << ", right " << model.right().reducedResolution().width << "x"
+           << model.right().reducedResolution().height;
+    drop("image size mismatch", detail.str());
+    return;
+  }
+  const std::string geometry_problem =
+      checkStereoGeometry(geometryFromProjections(model.left().projectionMatrix(), model.right().projectionMatrix()));
+  if (!geometry_problem.empty())
+  {
+    drop("invalid camera_info", geometry_problem);
+    return;
+  }
+  if (!rectified_input_ && (model.left().fx() <= 0.0 || model.left().intrinsicMatrix()(1, 1) <= 0.0 ||
+                            model.right().intrinsicMatrix()(0, 0) <= 0.0))
+  {
+    drop("invalid camera_info", "camera matrix K has a zero focal length: cannot rectify");
+    return;
+  }
+
+  cv_bridge::CvImageConstPtr left_cv, right_cv;
+  try
+  {
+    left_cv = cv_bridge::toCvShare(left_image);  // no copy: same encoding
+    right_cv = cv_bridge::toCvShare(right_image);
+  }
+  catch (const cv_bridge::Exception& error)
+  {
+    drop("unsupported encoding", error.what());
+    return;
+  }
+
+  const bool want_points = points_pub_.getNumSubscribers() > 0;
+  const bool want_disparity = disparity_pub_.getNumSubscribers() > 0;
+  const bool want_image = left_image_pub_.getNumSubscribers() > 0;
+  const bool want_info = left_info_pub_.getNumSubscribers() > 0;
+
+  std::lock_guard<std::mutex> processing_lock(processing_mutex_);
+  int factor;
+  {
+    std::lock_guard<std::mutex> lock(config_mutex_);
+    factor = downsampling_factor_;
+    if (matcher_dirty_ || !matcher_)
+    {
+      matcher_.reset(new DisparityMatcher(matcher_settings_));
+      matcher_dirty_ = false;
+    }
+  }
+  const cv::Size size = downsampledSize(full_size, factor);
+  if (size.width < 2 * matcher_->settings().num_disparities || size.height < matcher_->settings().block_size)
+  {
+    std::ostringstream detail;
+    detail << "working image " << size.width << "x" << size.height << " is too small for "
+           << matcher_->settings().num_disparities << " disparities (lower downsampling_factor)";
+    drop("image too small", detail.str());
+    return;
+  }
+
+  std_msgs::Header header = left_image->header;
+  header.frame_id = stripLeadingSlashes(header.frame_id);
+  const cv::Matx34d left_projection = downsampleProjection(model.left().projectionMatrix(), factor);
+  const cv::Matx34d right_projection = downsampleProjection(model.right().projectionMatrix(), factor);
+  const StereoGeometry geometry = geometryFromProjections(left_projection, right_projection);
+
+  try
+  {
+    // ---- rectified left (colour, published) and right (grey) at the working resolution --------
+    cv::Mat left_rect;
+    sensor_msgs::ImagePtr left_rect_msg = allocateImage(header, size, left_image->encoding, left_rect);
+    cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
+    cv::Mat right_rect(size, CV_8UC1);
+    if (rectified_input_)
+    {
+      downsampleImage(left_cv->image, factor, left_rect);
+      downsampleImage(right_gray_input, factor, right_rect);
+    }
+    else
+    {
+      if (maps_factor_ != factor || !sameCalibration(maps_left_info_, *left_info) ||
+          !sameCalibration(maps_right_info_, *right_info))
+      {
+        const auto& l = model.left();
+        const auto& r = model.right();
+        left_maps_ = buildRectifyMaps(l.intrinsicMatrix(), l.distortionCoeffs(), l.rotationMatrix(),
+                                      l.projectionMatrix(), full_size, factor);
+        right_maps_ = buildRectifyMaps(r.intrinsicMatrix(), r.distortionCoeffs(), r.rotationMatrix(),
+                                       r.projectionMatrix(), full_size, factor);
+        maps_left_info_ = *left_info;
+        maps_right_info_ = *right_info;
+        maps_factor_ = factor;
+      }
+      rectifyImage(left_cv->image, left_maps_, left_rect);
+      rectifyImage(right_gray_input, right_maps_, right_rect);
+    }
+
+    // ---- matching and cloud ----------------------------------------------------------------------
+    if (want_points || want_disparity)
+    {
+      cv::Mat disparity16;
+      matcher_->compute(toGray(left_rect, left_order), right_rect, disparity16);
+      const int16_t invalid_below = matcher_->invalidThreshold();
+
+      if (want_points)
+      {
+        sensor_msgs::PointCloud2Ptr cloud = boost::make_shared<sensor_msgs::PointCloud2>();
+        cloud->header = header;
+        cloud->height = size.height;
+        cloud->width = size.width;
+        cloud->is_dense = false;
+        cloud->is_bigendian = false;
+        sensor_msgs::PointCloud2Modifier modifier(*cloud);
+        modifier.setPointCloud2FieldsByString(2, "xyz", "rgb");  // PCL PointXYZRGB layout
+        modifier.resize(static_cast<std::size_t>(size.width) * size.height);
+        cloud->height = size.height;  // resize() makes the cloud 1 x N; keep it organized
+        cloud->width = size.width;
+        cloud->row_step = cloud->point_step * size.width;
+        PointLayout layout;
+        layout.data = cloud->data.data();
+        layout.point_step = cloud->point_step;
+        layout.row_step = cloud->row_step;
+        layout.xyz_offset = cloud->fields[0].offset;
+        layout.rgb_offset = cloud->fields[3].offset;
+        const std::size_t valid =
+            disparityToCloud(disparity16, invalid_below, left_rect, left_order, geometry, layout);
+        last_valid_fraction_ = static_cast<double>(valid) / (static_cast<double>(size.area()));
+        points_pub_.publish(cloud);
+      }
+      if (want_disparity)
+      {
+        stereo_msgs::DisparityImagePtr disparity = boost::make_shared<stereo_msgs::DisparityImage>();
+        disparity->header = header;
+        sensor_msgs::Image& image = disparity->image;
+        image.header = header;
+        image.width = size.width;
+        image.height = size.height;
+        image.encoding = enc::TYPE_32FC1;
+        image.step = size.width * sizeof(float);
+        image.data.resize(static_cast<std::size_t>(image.step) * size.height);
+        cv::Mat disparity_view(size, CV_32FC1, image.data.data(), image.step);
+        disparity16.convertTo(disparity_view, CV_32F, 1.0 / 16.0);
+        const float invalid = static_cast<float>(matcher_->settings().min_disparity - 1);
+        disparity_view.setTo(invalid, disparity16 < invalid_below);
+        disparity->f = static_cast<float>(geometry.fx);
+        disparity->T = static_cast<float>(geometry.baseline);
+        disparity->min_disparity = static_cast<float>(matcher_->settings().min_disparity);
+        disparity->max_disparity = static_cast<float>(matcher_->settings().min_disparity +
+                                                      matcher_->settings().num_disparities - 1);
+        disparity->delta_d = 1.0f / 16.0f;
+        disparity->valid_window.width = size.width;
+        disparity->valid_window.height = size.height;
+        disparity_pub_.publish(disparity);
+      }
+    }
+    if (want_image)
+      left_image_pub_.publish(left_rect_msg);
+    if (want_info)
+      left_info_pub_.publish(workingCameraInfo(header, size, left_projection));
+  }
+  catch (const cv::Exception& error)
+  {
+    drop("processing error", error.what());
+    return;
+  }
+
+  const double ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  std::lock_guard<std::mutex> lock(stats_mutex_);
+  ++processed_pairs_;
+  processing_ms_sum_ += ms;
+}
+
+void DenseCloudNodelet::checkSynchronization(const ros::WallTimerEvent&)
+{
+  const uint64_t left = left_images_, right = right_images_, left_info = left_infos_,
+                 right_info = right_infos_, sets = synchronized_sets_;
+  const uint64_t new_left = left - last_left_images_, new_right = right - last_right_images_;
+  const uint64_t new_left_info = left_info - last_left_infos_, new_right_info = right_info - last_right_infos_;
+  const uint64_t new_sets = sets - last_synchronized_sets_;
+  last_left_images_ = left;
+  last_right_images_ = right;
+  last_left_infos_ = left_info;
+  last_right_infos_ = right_info;
+  last_synchronized_sets_ = sets;
+  const uint64_t arrived = std::max(new_left, new_right);
+  if (arrived > 0 && new_sets == 0)
+  {
+    std::ostringstream detail;
+    detail << "no synchronized set in the last " << sync_check_period_ << " s; received left/image_raw "
+           << new_left << ", right/image_raw " << new_right << ", left/camera_info " << new_left_info
+           << ", right/camera_info " << new_right_info << " ("
+           << (approximate_sync_ ? "approximate" : "exact")
+           << " sync; check topic names and that all four stamps match)";
+    drop("inputs never synchronized", detail.str(), static_cast<int>(arrived));
+  }
+}
+
+void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& status)
+{
+  std::lock_guard<std::mutex> lock(stats_mutex_);
+  uint64_t dropped = 0;
+  for (const auto& entry : drops_by_reason_)
+    dropped += entry.second;
+  if (dropped == 0)
+    status.summary(diagnostic_msgs::DiagnosticStatus::OK,
+                   subscribed_ ? "processing" : "idle (no subscribers)");
+  else
+    status.summary(diagnostic_msgs::DiagnosticStatus::WARN, "pairs dropped; last: " + last_drop_);
+  status.add("processed pairs", processed_pairs_);
+  status.add("dropped pairs", dropped);
+  for (const auto& entry : drops_by_reason_)
+    status.add("dropped: " + entry.first, entry.second);
+  status.add("mean processing ms", processed_pairs_ ? processing_ms_sum_ / processed_pairs_ : 0.0);
+  status.add("valid point fraction (last cloud)", last_valid_fraction_);
+  status.add("received left images", static_cast<uint64_t>(left_images_));
+  status.add("received right images", static_cast<uint64_t>(right_images_));
+  status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
+  status.add("subscribed", subscribed_ ? "yes" : "no");
+}
+
+}  // namespace softtrack
+
+PLUGINLIB_EXPORT_CLASS(softtrack::DenseCloudNodelet, nodelet::Nodelet)
