@@ -64,3 +64,9 @@ def test_unknown_method_is_a_one_line_error(tmp_path, capsys):
     assert main(["suite", "--out", str(tmp_path), "--methods", "realtime,magic"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "magic" in err
+
+
+def test_step_time_table_totals_per_method():
+    text = suite.step_time_table({"exp1/simulate": 2.0, "exp1/lk": 1.5, "exp2/simulate": 3.0,
+                                  "exp2/lk": 2.5}, ["exp1", "exp2"], ["lk"], markdown=True)
+    assert "| total | 5.0 | 4.0 |" in text

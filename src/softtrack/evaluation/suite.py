@@ -192,6 +192,17 @@ def targets_table(checks, markdown=False) -> str:
                  [(c["target"], show(c), _verdict(c["passed"])) for c in checks], markdown)
 
 
+def step_time_table(step_seconds: Dict[str, float], scenarios, methods, markdown=False) -> str:
+    """Wall seconds of every step (simulate, each method), per scenario and in total."""
+    columns = ["simulate"] + list(methods)
+    body = []
+    for scenario in scenarios:
+        body.append([scenario] + [fmt(step_seconds.get(f"{scenario}/{c}"), 1) for c in columns])
+    totals = [sum(step_seconds.get(f"{s}/{c}", 0.0) for s in scenarios) for c in columns]
+    body.append(["total"] + [fmt(t, 1) for t in totals])
+    return table(["wall s"] + columns, body, markdown)
+
+
 def machine_note() -> str:
     import cv2
 
@@ -240,6 +251,13 @@ def write_markdown(path: Path, summary: dict) -> None:
         targets_table(summary["targets"], markdown=True),
         "",
         THESIS_REFERENCE,
+        "",
+        "## Wall time per step",
+        "",
+        "Seconds per process (start-up, reading frames and, for `track`, pacing at the source's"
+        " frame rate included; evaluation not included).",
+        "",
+        step_time_table(summary["step_seconds"], scenarios, methods, markdown=True),
         "",
     ]
     if summary["failures"]:
