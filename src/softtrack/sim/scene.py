@@ -67,6 +67,7 @@ class FrameResult:
     tip_cam_mm: Optional[np.ndarray]
     tip_rot_cam: Optional[np.ndarray]
     state: FrameState
+    views: tuple  # (left, right) render.ViewBuffers: node-level geometry, for checks
 
 
 def scaled_rig(width: int, height: int) -> StereoRig:
@@ -291,7 +292,7 @@ class Scene:
                            polygon_projected=poly, visibility=label, visible_fraction=vis_frac,
                            in_image_fraction=in_frac, ac_boundary_cam_mm=cam_b,
                            ac_interior_cam_mm=cam_i[self.ac_interior_export], tip_cam_mm=tip_cam,
-                           tip_rot_cam=rot, state=st)
+                           tip_rot_cam=rot, state=st, views=(left, right))
 
     def close(self) -> None:
         if self.pool is not None:
