@@ -20,7 +20,9 @@ catkin_python_setup()
 generate_dynamic_reconfigure_options(cfg/DenseCloud.cfg)
 
 # ---- messages and services (ROS integration) ---------------------------------------------------
-# (added by the ROS-integration work)
+add_message_files(FILES ActiveConstraint.msg)
+add_service_files(FILES SetConstraint.srv)
+generate_messages(DEPENDENCIES std_msgs geometry_msgs)
 
 catkin_package(
   CATKIN_DEPENDS roscpp rospy std_msgs std_srvs sensor_msgs geometry_msgs visualization_msgs
@@ -60,7 +62,7 @@ if(SOFTTRACK_SCRIPTS)
   catkin_install_python(PROGRAMS ${SOFTTRACK_SCRIPTS} DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
 endif()
 
-install(DIRECTORY launch rviz config DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
+install(DIRECTORY launch rviz DESTINATION ${CATKIN_PACKAGE_SHARE_DESTINATION})
 
 # ---- tests ---------------------------------------------------------------------------------------
 if(CATKIN_ENABLE_TESTING)
@@ -76,4 +78,8 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/dense_cloud_plane.test DEPENDENCIES softtrack_nodelets)
+  # Tracker node: real tissue under a known motion, services, malformed images.
+  catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/tracker_node.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
 endif()

@@ -27,11 +27,12 @@ $(VENV)/.installed: requirements.txt setup.py
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $@
 
-# A catkin workspace in the ignored build/ folder, with this repository linked as src/softtrack.
+# A catkin workspace in the ignored build/ folder, with this repository linked as src/softtrack
+# (entry by entry, see tools/link-package.sh).
 workspace: venv
 	mkdir -p $(WS)/src
-	ln -sfn $(ROOT) $(WS)/src/softtrack
-	cd $(WS) && catkin_make $(CATKIN_ARGS) 2>&1 | tools/quiet-build.sh
+	tools/link-package.sh $(ROOT) $(WS)/src/softtrack
+	cd $(WS) && catkin_make $(CATKIN_ARGS) 2>&1 | $(ROOT)/tools/quiet-build.sh
 
 build: workspace
 
@@ -41,7 +42,7 @@ test-python:
 	$(PY) -m pytest -q test/python
 
 test-ros:
-	cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | tools/quiet-build.sh
+	cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | $(ROOT)/tools/quiet-build.sh
 	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results
 
 bench:

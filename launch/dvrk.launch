@@ -1,0 +1,56 @@
+<!-- softtrack on a dVRK stereo endoscope (live, or a recorded bag with bag:=/path/to.bag).
+
+     Inputs: /$(arg stereo_rig_name)/{left,right}/{image_raw,camera_info}.
+     Outputs: /$(arg stereo_rig_name)/points2 (dense cloud), /$(arg stereo_rig_name)/left/image_rect_color,
+              /softtrack/constraint, /softtrack/polygon, /softtrack/overlay,
+              /softtrack/constraint_points, /softtrack/constraint_marker. -->
+<launch>
+  <arg name="stereo_rig_name" default="jhu_daVinci"/>
+  <arg name="rviz" default="true"/>
+  <!-- a polygon.json path, or an inline [[x, y], ...] list, in pixels of the full-resolution left image -->
+  <arg name="initial_polygon" default=""/>
+  <arg name="bag" default=""/>
+  <arg name="bag_rate" default="1.0"/>
+  <arg name="bag_args" default=""/>
+  <!-- true when the images are already rectified (softtrack's simulator bags are) -->
+  <arg name="rectified" default="false"/>
+  <!-- the cloud, the rectified image and so the tracker work at 1/downsampling_factor resolution -->
+  <arg name="downsampling_factor" default="2"/>
+  <arg name="mode" default="realtime"/>
+  <!-- rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/') -->
+  <arg name="camera_frame" default="left_frame"/>
+  <arg name="rviz_args" default=""/>
+  <arg name="respawn" default="true"/>
+
+  <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
+  <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
+        args="--clock --quiet --rate $(arg bag_rate) $(arg bag_args) $(arg bag)"/>
+
+  <group ns="$(arg stereo_rig_name)">
+    <node pkg="nodelet" type="nodelet" name="softtrack_manager" args="manager" output="screen"
+          respawn="$(arg respawn)"/>
+    <node pkg="nodelet" type="nodelet" name="dense_cloud" output="screen" respawn="$(arg respawn)"
+          args="load softtrack/DenseCloudNodelet softtrack_manager">
+      <param name="rectified" value="$(arg rectified)"/>
+      <param name="downsampling_factor" value="$(arg downsampling_factor)"/>
+    </node>
+    <node pkg="nodelet" type="nodelet" name="constraint_cloud" output="screen" respawn="$(arg respawn)"
+          args="load softtrack/ConstraintCloudNodelet softtrack_manager">
+      <remap from="constraint" to="/softtrack/constraint"/>
+      <remap from="constraint_points" to="/softtrack/constraint_points"/>
+      <remap from="constraint_marker" to="/softtrack/constraint_marker"/>
+    </node>
+  </group>
+
+  <node pkg="softtrack" type="tracker_node" name="softtrack" output="screen" respawn="$(arg respawn)">
+    <remap from="image" to="/$(arg stereo_rig_name)/left/image_rect_color"/>
+    <param name="mode" value="$(arg mode)"/>
+    <!-- the tracker's input is already reduced by the dense cloud: process it as it comes -->
+    <param name="scale" value="1.0"/>
+    <param name="initial_polygon" value="$(arg initial_polygon)"/>
+    <param name="initial_polygon_scale" value="$(eval 1.0 / float(arg('downsampling_factor')))"/>
+  </node>
+
+  <node pkg="rviz" type="rviz" name="rviz" if="$(arg rviz)"
+        args="-d $(find softtrack)/rviz/softtrack.rviz -f $(arg camera_frame) $(arg rviz_args)"/>
+</launch>

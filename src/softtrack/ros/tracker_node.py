@@ -1,0 +1,343 @@
+"""The tracker node: a thin rospy adapter around :class:`softtrack.tracker.Tracker`.
+
+Subscribes ``image`` (the rectified left image; in dvrk.launch the dense-cloud nodelet's
+``left/image_rect_color``, whose pixels are the cloud's rows and columns).  Publishes, privately:
+``~constraint`` (softtrack/ActiveConstraint), ``~polygon`` (geometry_msgs/PolygonStamped, pixels),
+``~overlay`` (the surgeon's HUD, only while someone watches) and diagnostics.  Services
+``~set_constraint`` (softtrack/SetConstraint) and ``~force_reinit`` (std_srvs/Trigger).
+
+Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...] list),
+``~initial_polygon_scale`` (multiplies it, e.g. 0.5 for a full-resolution polygon on the
+half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name.
+
+Latency stays bounded: the subscriber keeps only the newest image (queue_size=1) and hands it to a
+processing thread through a one-slot mailbox; an image replaced before it was processed is counted
+as dropped.  Bad images get a throttled error naming the reason and are counted; the node lives on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from collections import deque
+from typing import Optional
+
+import numpy as np
+
+import rospy
+from cv_bridge import CvBridge, CvBridgeError
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point32, PolygonStamped
+from sensor_msgs.msg import Image
+from std_srvs.srv import Trigger, TriggerResponse
+
+from softtrack.config import TrackerConfig
+from softtrack.geometry import PolygonError, validate_polygon
+from softtrack.msg import ActiveConstraint
+from softtrack.overlay import draw_overlay
+from softtrack.srv import SetConstraint, SetConstraintResponse
+from softtrack.tracker import FrameError, Tracker
+
+#: the most vertices a service call may define (larger is refused: bounded work per frame)
+MAX_VERTICES = 256
+#: recent frames kept so that a polygon drawn on an older frame can be applied where it was drawn
+FRAME_HISTORY = 25
+ENCODINGS = {"bgr8": None, "rgb8": "RGB2BGR", "bgra8": "BGRA2BGR", "rgba8": "RGBA2BGR"}
+
+
+def strip_frame_id(frame_id: str) -> str:
+    """tf2 rejects frame ids with a leading '/', which the dVRK uses."""
+    return frame_id.lstrip("/")
+
+
+def load_polygon_param(value, scale: float = 1.0):
+    """``~initial_polygon``: a path to a polygon.json, a JSON string or a list of [x, y]."""
+    if isinstance(value, str):
+        text = value.strip()
+        if not text:
+            return None
+        if not text.startswith("["):
+            with open(os.path.expanduser(text)) as f:
+                data = json.load(f)
+            value = data["polygon"] if isinstance(data, dict) else data
+        else:
+            value = json.loads(text)
+    poly = np.asarray(value, dtype=float)
+    if poly.ndim != 2 or poly.shape[1] != 2:
+        raise ValueError("initial_polygon must be a list of [x, y] pairs")
+    return poly * scale
+
+
+def config_from_params() -> TrackerConfig:
+    """TrackerConfig from the node's private parameters of the same names (unknown keys ignored:
+    they belong to the node itself)."""
+    names = set(TrackerConfig.__dataclass_fields__)
+    values = {k: rospy.get_param("~" + k) for k in names if rospy.has_param("~" + k)}
+    return TrackerConfig.from_mapping(values)
+
+
+class Mailbox:
+    """A one-slot, latest-wins hand-over between the subscriber and the processing thread."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._item = None
+        self.dropped = 0
+
+    def put(self, item) -> None:
+        with self._cv:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self._cv.notify()
+
+    def take(self, timeout: float):
+        with self._cv:
+            if self._item is None:
+                self._cv.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+class TrackerNode:
+    def __init__(self):
+        self.config = config_from_params()
+        self.tracker = Tracker(self.config)
+        self.bridge = CvBridge()
+        self.lock = threading.Lock()  # guards the tracker against service calls
+        self.pending_polygon = None  # (polygon, stamp or None) to apply on the next frame
+        self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, frame)
+        self.defined = False
+        self.size = None
+        self.new_size, self.new_size_count = None, 0
+        self.counts = {"received": 0, "processed": 0, "bad_image": 0, "size_change": 0}
+        self.last_error = ""
+        self.last_ms = float("nan")
+        self.last_polygon = None  # the last claimed AC, input pixels (to follow a size change)
+
+        self.pub_constraint = rospy.Publisher("~constraint", ActiveConstraint, queue_size=10)
+        self.pub_polygon = rospy.Publisher("~polygon", PolygonStamped, queue_size=10)
+        self.pub_overlay = rospy.Publisher("~overlay", Image, queue_size=1)
+        self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
+        rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
+        rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
+
+        initial = rospy.get_param("~initial_polygon", "")
+        if initial:
+            try:
+                poly = load_polygon_param(initial, float(rospy.get_param("~initial_polygon_scale", 1.0)))
+                self.pending_polygon = (poly, None)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                rospy.logerr("softtrack: ~initial_polygon unusable (%s); waiting for set_constraint", exc)
+
+        self.mailbox = Mailbox()
+        self.sub = rospy.Subscriber("image", Image, self.mailbox.put, queue_size=1,
+                                    buff_size=2 ** 24, tcp_nodelay=True)
+        self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
+        self.worker.start()
+        rospy.Timer(rospy.Duration(1.0), self.publish_diagnostics)
+        rospy.on_shutdown(self.tracker.close)
+
+    # ------------------------------------------------------------------ services
+    def on_set_constraint(self, req):
+        pts = [(p.x, p.y) for p in req.polygon]
+        if len(pts) > MAX_VERTICES:
+            return SetConstraintResponse(False, f"polygon has {len(pts)} vertices; at most {MAX_VERTICES}")
+        with self.lock:
+            size = self.size
+            stamp = None if req.stamp.is_zero() else req.stamp
+            if stamp is not None and not any(s == stamp for s, _ in self.history):
+                return SetConstraintResponse(False, f"unknown stamp {stamp.to_sec():.6f}: not among the "
+                                                    f"last {FRAME_HISTORY} frames")
+        if size is None:
+            return SetConstraintResponse(False, "no image received yet: the polygon cannot be checked")
+        try:
+            poly = validate_polygon(pts, size, MAX_VERTICES)
+        except PolygonError as exc:
+            return SetConstraintResponse(False, str(exc))
+        with self.lock:
+            self.pending_polygon = (poly, stamp)
+        return SetConstraintResponse(True, f"active constraint of {len(poly)} vertices accepted")
+
+    def on_force_reinit(self, _req):
+        with self.lock:
+            if not self.defined:
+                return TriggerResponse(False, "no active constraint defined yet")
+            self.tracker.force_reinit()
+        return TriggerResponse(True, "re-initialization requested")
+
+    # ------------------------------------------------------------------ processing
+    def loop(self):
+        while not rospy.is_shutdown():
+            msg = self.mailbox.take(0.5)
+            if msg is None:
+                continue
+            try:
+                self.process(msg)
+            except Exception as exc:  # the node must outlive anything one image can do
+                self.count_error("bad_image", f"processing failed: {exc!r}")
+
+    def count_error(self, key, reason):
+        self.counts[key] += 1
+        self.last_error = reason
+        rospy.logerr_throttle(2.0, "softtrack tracker: image skipped: " + reason)
+
+    def to_bgr(self, msg) -> Optional[np.ndarray]:
+        import cv2
+
+        if msg.width == 0 or msg.height == 0:
+            self.count_error("bad_image", f"zero-size image {msg.width}x{msg.height}")
+            return None
+        if msg.encoding not in ENCODINGS:
+            self.count_error("bad_image", f"unsupported encoding '{msg.encoding}' "
+                                          f"(colour needed: {', '.join(ENCODINGS)})")
+            return None
+        channels = 4 if msg.encoding.endswith("a8") else 3
+        if msg.step < msg.width * channels or len(msg.data) < msg.step * msg.height:
+            self.count_error("bad_image", f"image data ({len(msg.data)} bytes, step {msg.step}) does "
+                                          f"not match {msg.width}x{msg.height} {msg.encoding}")
+            return None
+        try:
+            img = self.bridge.imgmsg_to_cv2(msg, desired_encoding="passthrough")
+        except (CvBridgeError, TypeError, ValueError) as exc:
+            self.count_error("bad_image", f"cv_bridge: {exc}")
+            return None
+        conv = ENCODINGS[msg.encoding]
+        return np.ascontiguousarray(img) if conv is None else cv2.cvtColor(img, getattr(cv2, "COLOR_" + conv))
+
+    def process(self, msg):
+        self.counts["received"] += 1
+        frame = self.to_bgr(msg)
+        if frame is None:
+            return
+        size = (frame.shape[1], frame.shape[0])
+        with self.lock:
+            if self.size is not None and size != self.size and self.defined:
+                if not self.handle_size_change(size):
+                    return
+            self.size = size
+            self.history.append((msg.header.stamp, frame))
+            pending, self.pending_polygon = self.pending_polygon, None
+            try:
+                if pending is not None:
+                    result = self.define(pending, msg.header.stamp)
+                    if result is None:
+                        return
+                elif not self.defined:
+                    self.publish(msg, None, "waiting")
+                    return
+                else:
+                    result = self.tracker.update(frame)
+            except FrameError as exc:
+                self.count_error("bad_image", str(exc))
+                return
+            except PolygonError as exc:
+                rospy.logerr("softtrack: active constraint refused: %s", exc)
+                self.defined = False
+                return
+        self.counts["processed"] += 1
+        self.last_ms = result.ms
+        if result.polygon is not None:
+            self.last_polygon = result.polygon
+        self.publish(msg, result, result.phase)
+        if self.pub_overlay.get_num_connections() > 0:
+            img = draw_overlay(frame, result, self.config, hz=1000.0 / max(result.ms, 1e-3),
+                               last_reinit_reliability=getattr(self.tracker.last_reinit, "reliability", None))
+            out = self.bridge.cv2_to_imgmsg(img, encoding="bgr8")
+            out.header = msg.header
+            out.header.frame_id = strip_frame_id(msg.header.frame_id)
+            self.pub_overlay.publish(out)
+
+    def define(self, pending, current_stamp):
+        """Starts tracking a new AC: on the frame it was drawn on, then forward to the current one."""
+        poly, stamp = pending
+        frames = list(self.history)
+        start = 0
+        if stamp is not None:
+            idx = [i for i, (s, _) in enumerate(frames) if s == stamp]
+            if not idx:
+                rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
+                start = len(frames) - 1
+            else:
+                start = idx[0]
+        else:
+            start = len(frames) - 1
+        result = self.tracker.init(frames[start][1], poly)
+        for _, f in frames[start + 1:]:
+            result = self.tracker.update(f)
+        self.defined = True
+        rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+        return result
+
+    def handle_size_change(self, size) -> bool:
+        """Skips frames of a new size; after a second of them, follows the camera to the new size
+        (the AC rescaled and re-defined).  Returns True when the frame may be processed."""
+        self.count_error("size_change", f"image size changed from {self.size[0]}x{self.size[1]} to "
+                                        f"{size[0]}x{size[1]}")
+        if size != self.new_size:
+            self.new_size, self.new_size_count = size, 0
+        self.new_size_count += 1
+        if self.new_size_count < 25 or self.last_polygon is None:
+            return False
+        scale = np.array(size, float) / np.array(self.size, float)
+        poly = np.clip(self.last_polygon * scale, 0, np.array(size, float) - 1)
+        rospy.logwarn("softtrack: image size is now %dx%d; re-defining the AC at that size", *size)
+        self.history.clear()
+        self.pending_polygon = (poly, None)
+        self.new_size = None
+        return True
+
+    # ------------------------------------------------------------------ output
+    def publish(self, msg, result, phase):
+        out = ActiveConstraint()
+        out.header.stamp = msg.header.stamp
+        out.header.frame_id = strip_frame_id(msg.header.frame_id)
+        out.phase = phase
+        out.image_width, out.image_height = (self.size or (msg.width, msg.height))
+        nan = float("nan")
+        valid = result is not None and result.polygon is not None
+        out.valid = valid
+        if valid:
+            out.polygon = [Point32(float(x), float(y), 0.0) for x, y in result.polygon]
+            out.reliability = float(result.reliability)
+            out.tracker_reliability = float(result.tracker_reliability)
+        else:
+            out.reliability = out.tracker_reliability = nan
+        if result is not None:
+            out.live_trackers = int(result.trackers)
+            out.reinit_count = int(result.reinit_count)
+            out.processing_ms = float(result.ms)
+        self.pub_constraint.publish(out)
+        poly = PolygonStamped()
+        poly.header = out.header
+        poly.polygon.points = out.polygon
+        self.pub_polygon.publish(poly)
+
+    def publish_diagnostics(self, _event=None):
+        st = DiagnosticStatus()
+        st.name = rospy.get_name() + ": tracker"
+        st.hardware_id = "softtrack"
+        bad = self.counts["bad_image"] + self.counts["size_change"]
+        st.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
+        st.message = self.last_error if bad else "ok"
+        values = dict(self.counts, dropped=self.mailbox.dropped, defined=self.defined,
+                      phase=self.tracker.phase, last_ms=round(self.last_ms, 2)
+                      if not math.isnan(self.last_ms) else "nan")
+        st.values = [KeyValue(k, str(v)) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = rospy.Time.now()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+
+def main():
+    rospy.init_node("softtrack")
+    try:
+        TrackerNode()
+    except ValueError as exc:  # a bad tracker parameter: one clear line, not a traceback
+        rospy.logfatal("softtrack: bad parameter: %s", exc)
+        raise SystemExit(2)
+    rospy.spin()

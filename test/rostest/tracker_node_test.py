@@ -1,0 +1,172 @@
+#!/usr/bin/python3
+# (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
+"""rostest of the tracker node (tracker_node.test): a real in-vivo frame under a known motion is
+published as the rectified left image (640x360, dVRK-style frame id with a leading '/'); every
+ActiveConstraint is checked against the true polygon; then the services and malformed images."""
+import threading
+import time
+import unittest
+
+import cv2
+import numpy as np
+import rospy
+import rostest
+from cv_bridge import CvBridge
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Point32
+from sensor_msgs.msg import Image
+from std_srvs.srv import Trigger
+
+from softtrack.geometry import polygon_jaccard
+from softtrack.msg import ActiveConstraint
+from softtrack.srv import SetConstraint
+from softtrack.synthetic import Motion, make_sequence
+
+FRAME_ID = "/left_frame"
+RATE = 25.0
+
+
+class TrackerNodeTest(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        rospy.init_node("tracker_node_test")
+        full = make_sequence(75, Motion(pan=(2.0, 1.0)))
+        cls.frames = [cv2.resize(f, (640, 360), interpolation=cv2.INTER_AREA) for f in full.frames]
+        cls.truth = [t * 0.5 for t in full.truth]
+        cls.bridge = CvBridge()
+        cls.pub = rospy.Publisher("/camera/image_rect_color", Image, queue_size=5)
+        cls.received = {}
+        cls.lock = threading.Lock()
+        cls.diag = []
+        rospy.Subscriber("/softtrack/constraint", ActiveConstraint, cls.on_constraint, queue_size=100)
+        rospy.Subscriber("/diagnostics", DiagnosticArray, cls.diag.append, queue_size=10)
+        deadline = time.time() + 30
+        while cls.pub.get_num_connections() == 0 and time.time() < deadline:
+            time.sleep(0.1)
+        cls.stamps = {}
+
+    @classmethod
+    def on_constraint(cls, msg):
+        with cls.lock:
+            cls.received[msg.header.stamp.to_nsec()] = msg
+
+    def publish(self, frame, stamp=None, encoding="bgr8"):
+        msg = self.bridge.cv2_to_imgmsg(frame, encoding=encoding)
+        msg.header.stamp = stamp or rospy.Time.now()
+        msg.header.frame_id = FRAME_ID
+        self.pub.publish(msg)
+        return msg.header.stamp
+
+    def stream(self, indices):
+        rate = rospy.Rate(RATE)
+        sent = []
+        for i in indices:
+            sent.append((i, self.publish(self.frames[i])))
+            rate.sleep()
+        time.sleep(1.0)
+        return sent
+
+    def node_stats(self):
+        for d in reversed(self.diag):
+            for st in d.status:
+                if st.name.endswith("softtrack: tracker"):
+                    return {kv.key: kv.value for kv in st.values}
+        return {}
+
+    def test_1_tracks_real_tissue_with_the_true_polygon(self):
+        sent = self.stream(range(len(self.frames)))
+        with self.lock:
+            got = {i: self.received.get(s.to_nsec()) for i, s in sent}
+        answered = [i for i, m in got.items() if m is not None]
+        self.assertGreaterEqual(len(answered), 0.95 * len(sent), "constraints for too few frames")
+        valid = [i for i in answered if got[i].valid]
+        self.assertGreaterEqual(len(valid), 0.95 * len(sent))
+        jac = [polygon_jaccard(np.array([[p.x, p.y] for p in got[i].polygon]), self.truth[i]) for i in valid]
+        self.assertGreaterEqual(min(jac), 0.85, f"worst Jaccard {min(jac):.3f}")
+        m = got[valid[-1]]
+        self.assertEqual(m.header.frame_id, "left_frame")  # no leading slash
+        self.assertEqual((m.image_width, m.image_height), (640, 360))
+        self.assertTrue(m.phase in ("init", "tracking"))
+        self.assertGreater(m.live_trackers, 10)
+        self.__class__.stamps = dict(sent)
+
+    def test_2_services_refuse_bad_polygons_and_accept_good_ones(self):
+        rospy.wait_for_service("/softtrack/set_constraint", 10)
+        setc = rospy.ServiceProxy("/softtrack/set_constraint", SetConstraint)
+        P = lambda pts: [Point32(x, y, 0) for x, y in pts]
+        zero = rospy.Time(0)
+        cases = [
+            (P([(10, 10), (50, 50)]), zero, "at least 3"),
+            (P([(10, 10), (900, 10), (10, 50)]), zero, "outside"),
+            (P([(10, 10), (60, 50), (60, 10), (10, 40)]), zero, "self-intersecting"),
+            (P([(10, 10), (float("nan"), 10), (10, 50)]), zero, "non-finite"),
+            (P([(100 + 50 * np.cos(t), 100 + 50 * np.sin(t)) for t in np.linspace(0, 6.2, 300)]), zero,
+             "at most"),
+            (P([(200, 100), (400, 100), (300, 250)]), rospy.Time(12345, 0), "unknown stamp"),
+        ]
+        for polygon, stamp, words in cases:
+            answer = setc(polygon, stamp)
+            self.assertFalse(answer.success, words)
+            self.assertIn(words, answer.message)
+        # a good polygon on a frame it still has (the last one streamed), then tracked onwards
+        pts = self.truth[5]
+        stamp = self.publish(self.frames[5])
+        time.sleep(0.5)
+        answer = setc(P(pts), stamp)
+        self.assertTrue(answer.success, answer.message)
+        sent = self.stream(range(6, 30))
+        with self.lock:
+            last = self.received.get(sent[-1][1].to_nsec())
+        self.assertIsNotNone(last)
+        self.assertTrue(last.valid)
+        self.assertGreaterEqual(polygon_jaccard(np.array([[p.x, p.y] for p in last.polygon]),
+                                                self.truth[29]), 0.85)
+        # the surgeon's switch: the next frame is a re-initialization with no AC claimed
+        force = rospy.ServiceProxy("/softtrack/force_reinit", Trigger)
+        self.assertTrue(force().success)
+        s = self.publish(self.frames[30])
+        time.sleep(0.5)
+        with self.lock:
+            m = self.received.get(s.to_nsec())
+        self.assertIsNotNone(m)
+        self.assertEqual(m.phase, "reinit")
+        self.assertFalse(m.valid)
+        self.assertEqual(len(m.polygon), 0)
+        self.stream(range(31, 45))  # the worker re-finds it
+
+    def test_3_survives_malformed_images(self):
+        before = self.node_stats()
+        bad = []
+        # wrong encodings
+        bad.append(self.bridge.cv2_to_imgmsg(np.zeros((360, 640), np.uint16), encoding="mono16"))
+        bad.append(self.bridge.cv2_to_imgmsg(np.zeros((360, 640), np.float32), encoding="32FC1"))
+        bad.append(self.bridge.cv2_to_imgmsg(np.zeros((360, 640), np.uint8), encoding="mono8"))
+        # zero size
+        z = Image(height=0, width=0, encoding="bgr8", step=0, data=b"")
+        bad.append(z)
+        # a step / data length that does not match
+        short = self.bridge.cv2_to_imgmsg(self.frames[0], encoding="bgr8")
+        short.data = short.data[: len(short.data) // 2]
+        bad.append(short)
+        # a size change (a few frames: not yet a new camera mode)
+        bad.append(self.bridge.cv2_to_imgmsg(cv2.resize(self.frames[0], (320, 180)), encoding="bgr8"))
+        for msg in bad:
+            msg.header.stamp = rospy.Time.now()
+            msg.header.frame_id = FRAME_ID
+            self.pub.publish(msg)
+            time.sleep(0.15)
+        sent = self.stream(range(45, 75))
+        with self.lock:
+            got = [self.received.get(s.to_nsec()) for _, s in sent]
+        self.assertGreaterEqual(sum(1 for m in got if m is not None and m.valid), 0.8 * len(sent),
+                                "valid output did not resume after malformed images")
+        time.sleep(1.5)  # one diagnostics period
+        after = self.node_stats()
+        bad_count = int(after.get("bad_image", 0)) - int(before.get("bad_image", 0))
+        size_count = int(after.get("size_change", 0)) - int(before.get("size_change", 0))
+        self.assertEqual(bad_count, 5, after)
+        self.assertEqual(size_count, 1, after)
+
+
+if __name__ == "__main__":
+    rostest.rosrun("softtrack", "tracker_node", TrackerNodeTest)
