@@ -39,15 +39,24 @@ include_directories(include ${catkin_INCLUDE_DIRS} ${OpenCV_INCLUDE_DIRS})
 add_library(softtrack_stereo_core src/nodelets/disparity_to_cloud.cpp)
 target_link_libraries(softtrack_stereo_core ${OpenCV_LIBRARIES})
 
-add_library(softtrack_nodelets src/nodelets/dense_cloud_nodelet.cpp)
-add_dependencies(softtrack_nodelets ${PROJECT_NAME}_gencfg ${catkin_EXPORTED_TARGETS})
-target_link_libraries(softtrack_nodelets softtrack_stereo_core ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+# The constraint cloud (the AC's points of the dense cloud) and its ROS-free selection core.
+add_library(softtrack_polygon_select src/nodelets/polygon_select.cpp)
+target_link_libraries(softtrack_polygon_select ${OpenCV_LIBRARIES})
+
+add_library(softtrack_nodelets src/nodelets/dense_cloud_nodelet.cpp src/nodelets/constraint_cloud_nodelet.cpp)
+add_dependencies(softtrack_nodelets ${PROJECT_NAME}_gencfg ${PROJECT_NAME}_generate_messages_cpp
+                 ${catkin_EXPORTED_TARGETS})
+target_link_libraries(softtrack_nodelets softtrack_stereo_core softtrack_polygon_select ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
 
 # Disparity/depth of one rectified pair through the same core (accuracy evaluation, docs/dense_cloud.md).
 add_executable(softtrack_stereo_eval src/nodelets/stereo_eval_main.cpp)
 target_link_libraries(softtrack_stereo_eval softtrack_stereo_core ${OpenCV_LIBRARIES})
 
-install(TARGETS softtrack_stereo_core softtrack_nodelets softtrack_stereo_eval
+# Per-frame cost of the constraint cloud (issue target: <= 5 ms at half resolution).
+add_executable(softtrack_bench_constraint_cloud tools/bench_constraint_cloud.cpp)
+target_link_libraries(softtrack_bench_constraint_cloud softtrack_polygon_select ${catkin_LIBRARIES})
+
+install(TARGETS softtrack_stereo_core softtrack_polygon_select softtrack_nodelets softtrack_stereo_eval
   ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
@@ -78,6 +87,8 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/dense_cloud_plane.test DEPENDENCIES softtrack_nodelets)
+  catkin_add_gtest(test_polygon_select test/cpp/test_polygon_select.cpp)
+  target_link_libraries(test_polygon_select softtrack_polygon_select ${catkin_LIBRARIES})
   # Tracker node: real tissue under a known motion, services, malformed images.
   catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})

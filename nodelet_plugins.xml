@@ -6,4 +6,11 @@
       frame, with the rectified left image at the cloud's resolution (left/image_rect_color).
     </description>
   </class>
+  <class name="softtrack/ConstraintCloudNodelet" type="softtrack::ConstraintCloudNodelet"
+         base_class_type="nodelet::Nodelet">
+    <description>
+      The points of an organized cloud (points2) whose pixel lies inside the tracked active
+      constraint (constraint): constraint_points, and the AC boundary on the surface as a marker.
+    </description>
+  </class>
 </library>
