@@ -48,6 +48,11 @@ test-ros:
 bench:
 	$(PY) -m softtrack bench
 
+# Simulator speed: median and p99 time per stereo frame, rendering alone and with PNG writing.
+.PHONY: bench-sim
+bench-sim:
+	$(PY) -m softtrack.sim.bench --scenario exp5 --frames 100
+
 # The benchmark suite (simulate -> track -> evaluate, 5 scenarios x 4 methods); SUITE_ARGS e.g.
 # "--frames 300". Writes suite-out/ (ignored) and the combined report docs/results.md.
 .PHONY: suite

@@ -125,17 +125,19 @@ class Renderer:
         step, rig = self.STEP, self.rig
         gh, gw = node_image.shape[:2]
         big = cv2.resize(node_image, (gw * step, gh * step), interpolation=cv2.INTER_LINEAR)
-        return np.ascontiguousarray(big[step:step + rig.height, step:step + rig.width])
+        # A strided view: OpenCV takes it as it is (row step), so the crop costs no copy.
+        return big[step:step + rig.height, step:step + rig.width]
 
     # -- geometry -------------------------------------------------------------------------------
-    def intersect_surface(self, grid: np.ndarray, pose: CameraPose):
+    def intersect_surface(self, grid: np.ndarray, pose: CameraPose, hgrid: Optional[np.ndarray] = None):
         """Depth (gh, gw), world points (gh, gw, 3), surface samples (gh, gw, 5) and world ray
         directions of each node's ray.
 
         Newton's method on g(s) = C_z + s d_z - H(C_xy + s d_xy), from the plane at mean height.
         """
         g = self.grid_frame
-        hgrid = np.ascontiguousarray(grid[..., :3])
+        if hgrid is None:  # the height channels alone, contiguous: 40 % less to interpolate
+            hgrid = np.ascontiguousarray(grid[..., :3])
         d = self.rays_cam @ pose.R.T.astype(np.float32)  # world directions, z-component = depth
         dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
         C = pose.C.astype(np.float32)
@@ -246,10 +248,10 @@ class Renderer:
     # -- one view -------------------------------------------------------------------------------
     def render(self, grid: np.ndarray, pose: CameraPose, light: np.ndarray,
                cylinders: List[Cylinder], effects: Effects, want_depth: bool = True,
-               texture: Optional[np.ndarray] = None) -> ViewBuffers:
+               texture: Optional[np.ndarray] = None, hgrid: Optional[np.ndarray] = None) -> ViewBuffers:
         """Render one camera's image (and depth) of the surface ``grid`` and the instrument."""
         tex = self.texture if texture is None else texture
-        s, points, sample, d = self.intersect_surface(grid, pose)
+        s, points, sample, d = self.intersect_surface(grid, pose, hgrid)
         # Texture coordinates of the tissue seen at each node.
         u = points[..., 0] - sample[..., WX]
         v = points[..., 1] - sample[..., WY]

@@ -13,7 +13,7 @@ import numpy as np
 from .camera import CameraPose, StereoRig
 from .render import Cylinder, Effects, Renderer
 from .scenarios import SCENARIOS, Script, Tool
-from .surface import Bump, GridFrame, Surface, SurfaceState, material_to_world, sample_grid, H
+from .surface import Bump, GridFrame, Surface, SurfaceState, material_to_world
 from .texture import paint_polygon, tissue_texture
 
 FPS = 25.0
@@ -43,6 +43,7 @@ class FrameState:
     time_s: float
     pose: CameraPose
     grid: np.ndarray
+    hgrid: np.ndarray  # the grid's height channels (H, Hx, Hy), contiguous
     cylinders: List[Cylinder]
     tip_world: Optional[np.ndarray]  # jaw-tip midpoint, mm
     tool_axes: Optional[np.ndarray]  # 3x3 world rotation of the tool-tip frame (z along the jaws)
@@ -170,19 +171,15 @@ class Scene:
                           noise_offset=tuple(int(v) for v in frame_rng.integers(0, 64, 2)))
         self._right_noise = tuple(int(v) for v in frame_rng.integers(0, 64, 2))
         light = pose.C + pose.R @ np.array([self.rig.baseline_mm / 2, -2.5, 0.0])
-        return FrameState(index=index, time_s=t, pose=pose, grid=grid, cylinders=cylinders, tip_world=tip,
+        return FrameState(index=index, time_s=t, pose=pose, grid=grid,
+                          hgrid=np.ascontiguousarray(grid[..., :3]), cylinders=cylinders, tip_world=tip,
                           tool_axes=axes, effects=effects, light=light)
 
     def _place_tool(self, tool: Tool, surface: SurfaceState, pose: CameraPose):
         """Tip position, tool axes and the deformation the tool makes."""
         bumps: List[Bump] = []
         rest = np.array(tool.tip_xy, float)
-        grid_wo_tool = None
-        if abs(tool.height_mm) < 30:
-            grid_wo_tool = self.surface.grid_at(surface)
-            ground = float(sample_grid(grid_wo_tool, self.grid_frame, rest[:1], rest[1:])[0, H])
-        else:
-            ground = 0.0
+        ground = self.surface.height_at(surface, rest[0], rest[1])
         xy = rest.copy()
         z = ground + tool.height_mm
         if tool.grasp_lift_mm > 0:
@@ -197,7 +194,7 @@ class Scene:
         tip = np.array([xy[0], xy[1], z])
         if tool.near_camera > 0:
             # Close to the lens, across the line of sight to the AC: the shaft fills the AC's view.
-            ac_world = np.array([self.ac_xy[0], self.ac_xy[1], ground if grid_wo_tool is not None else 0.0])
+            ac_world = np.array([self.ac_xy[0], self.ac_xy[1], self.surface.height_at(surface, *self.ac_xy)])
             sight = ac_world - pose.C
             sight /= np.linalg.norm(sight)
             anchor = pose.C + tool.near_depth_mm * sight
@@ -242,8 +239,8 @@ class Scene:
         if not effects:
             fx_left = fx_right = Effects(exposure=st.effects.exposure)
         right_pose = st.pose.right(self.rig)
-        args_l = (st.grid, st.pose, st.light, st.cylinders, fx_left, want_depth, texture)
-        args_r = (st.grid, right_pose, st.light, st.cylinders, fx_right, False, texture)
+        args_l = (st.grid, st.pose, st.light, st.cylinders, fx_left, want_depth, texture, st.hgrid)
+        args_r = (st.grid, right_pose, st.light, st.cylinders, fx_right, False, texture, st.hgrid)
         if self.pool is not None:
             fut = self.pool.submit(self.renderer.render, *args_r)
             left = self.renderer.render(*args_l)

@@ -91,6 +91,19 @@ class Surface:
         self.heart_modes = (np.exp(-r2 / (2 * 40.0 ** 2)).astype(np.float32),
                             (np.cos(np.sqrt(r2) / 12.0) * np.exp(-r2 / (2 * 50.0 ** 2))).astype(np.float32))
 
+    def height_at(self, state: SurfaceState, x: float, y: float) -> float:
+        """Height H(x, y) (mm) under ``state``, without building the grid (for placing the tool)."""
+        g = self.grid
+        if not hasattr(self, "_modes"):
+            self._modes = np.ascontiguousarray(np.stack(
+                [self.base, self.breath_mode, self.heart_modes[0], self.heart_modes[1]], -1))
+        m = sample_grid(self._modes, g, np.array([x]), np.array([y]))[0]
+        h = (m[0] + state.breathing_mm * m[1] + state.heartbeat_mm[0] * m[2]
+             + state.heartbeat_mm[1] * m[3])
+        for b in state.bumps:
+            h += b.amp_mm * np.exp(-((x - b.x) ** 2 + (y - b.y) ** 2) / (2 * b.sigma_mm ** 2))
+        return float(h)
+
     def grid_at(self, state: SurfaceState) -> np.ndarray:
         """The (height, width, 5) float32 grid [H, Hx, Hy, Wx, Wy] for ``state``."""
         g = self.grid
