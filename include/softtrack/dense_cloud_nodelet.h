@@ -2,10 +2,12 @@
 #pragma once
 
 #include <atomic>
+#include <condition_variable>
 #include <map>
 #include <memory>
 #include <mutex>
 #include <string>
+#include <thread>
 
 #include <boost/shared_ptr.hpp>
 #include <diagnostic_updater/diagnostic_updater.h>
@@ -32,6 +34,7 @@ class DenseCloudNodelet : public nodelet::Nodelet
 {
 public:
   DenseCloudNodelet() = default;
+  ~DenseCloudNodelet() override;
 
 private:
   using Image = sensor_msgs::Image;
@@ -47,6 +50,12 @@ private:
                       const sensor_msgs::ImageConstPtr& right_image,
                       const sensor_msgs::CameraInfoConstPtr& left_info,
                       const sensor_msgs::CameraInfoConstPtr& right_info);
+  /// The worker thread: always processes the newest synchronized set.
+  void processingLoop();
+  void processPair(const sensor_msgs::ImageConstPtr& left_image,
+                   const sensor_msgs::ImageConstPtr& right_image,
+                   const sensor_msgs::CameraInfoConstPtr& left_info,
+                   const sensor_msgs::CameraInfoConstPtr& right_info);
   void configCallback(DenseCloudConfig& config, uint32_t level);
   /// Periodic check that inputs which arrive also form synchronized sets.
   void checkSynchronization(const ros::WallTimerEvent& event);
@@ -77,9 +86,19 @@ private:
   std::shared_ptr<diagnostic_updater::Updater> updater_;
   ros::WallTimer sync_timer_, diagnostic_timer_;
 
-  // Matching state, guarded by processing_mutex_ (one pair at a time: OpenCV matchers are not
-  // thread-safe and the remap tables are shared).
-  std::mutex processing_mutex_;
+  // The newest synchronized set not yet processed (a newer one replaces it: counted as "busy").
+  struct StereoSet
+  {
+    sensor_msgs::ImageConstPtr left_image, right_image;
+    sensor_msgs::CameraInfoConstPtr left_info, right_info;
+  };
+  std::mutex pending_mutex_;
+  std::condition_variable pending_ready_;
+  StereoSet pending_;
+  bool shutting_down_ = false;
+  std::thread worker_;
+
+  // Matching state, used by the worker thread only (OpenCV matchers are not thread-safe).
   std::mutex config_mutex_;
   MatcherSettings matcher_settings_;
   int downsampling_factor_ = 2;

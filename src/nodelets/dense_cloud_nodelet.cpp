@@ -56,6 +56,21 @@ bool sameCalibration(const sensor_msgs::CameraInfo& a, const sensor_msgs::Camera
          a.roi.width == b.roi.width && a.roi.height == b.roi.height;
 }
 
+/// Why two camera_info messages are not a rectified stereo pair (equal fx, fy, cy in P), or "".
+std::string checkRectifiedPair(const sensor_msgs::CameraInfo& left, const sensor_msgs::CameraInfo& right)
+{
+  // P = [fx 0 cx Tx; 0 fy cy Ty; 0 0 1 0]: indices 0 (fx), 5 (fy), 6 (cy).
+  if (left.P[0] != right.P[0] || left.P[5] != right.P[5] || left.P[6] != right.P[6])
+  {
+    std::ostringstream why;
+    why << "left and right projections P differ (fx " << left.P[0] << " vs " << right.P[0] << ", fy "
+        << left.P[5] << " vs " << right.P[5] << ", cy " << left.P[6] << " vs " << right.P[6]
+        << "): not a rectified stereo pair";
+    return why.str();
+  }
+  return "";
+}
+
 /// Camera info of the published rectified, downsampled left image.
 sensor_msgs::CameraInfoPtr workingCameraInfo(const std_msgs::Header& header, const cv::Size& size,
                                              const cv::Matx34d& projection)
@@ -162,6 +177,7 @@ void DenseCloudNodelet::onInit()
     disparity_pub_ = nh.advertise<stereo_msgs::DisparityImage>("disparity", 1, connect_cb, connect_cb);
   }
 
+  worker_ = std::thread(&DenseCloudNodelet::processingLoop, this);
   sync_timer_ = nh.createWallTimer(ros::WallDuration(sync_check_period_),
                                    &DenseCloudNodelet::checkSynchronization, this);
   diagnostic_timer_ = nh.createWallTimer(
@@ -246,12 +262,57 @@ void DenseCloudNodelet::drop(const std::string& reason, const std::string& detai
   }
 }
 
+DenseCloudNodelet::~DenseCloudNodelet()
+{
+  {
+    std::lock_guard<std::mutex> lock(pending_mutex_);
+    shutting_down_ = true;
+  }
+  pending_ready_.notify_all();
+  if (worker_.joinable())
+    worker_.join();
+}
+
 void DenseCloudNodelet::stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
                                        const sensor_msgs::ImageConstPtr& right_image,
                                        const sensor_msgs::CameraInfoConstPtr& left_info,
                                        const sensor_msgs::CameraInfoConstPtr& right_info)
 {
+  // Hand the set to the worker and return: the manager's callback threads never wait for matching,
+  // so the subscriber queues keep both streams (a full queue would drop one side and desynchronize).
   ++synchronized_sets_;
+  bool replaced = false;
+  {
+    std::lock_guard<std::mutex> lock(pending_mutex_);
+    replaced = static_cast<bool>(pending_.left_image);
+    pending_ = StereoSet{ left_image, right_image, left_info, right_info };
+  }
+  pending_ready_.notify_one();
+  if (replaced)
+    drop("busy", "a newer pair arrived before this one was processed (processing slower than input)");
+}
+
+void DenseCloudNodelet::processingLoop()
+{
+  while (true)
+  {
+    StereoSet set;
+    {
+      std::unique_lock<std::mutex> lock(pending_mutex_);
+      pending_ready_.wait(lock, [this] { return shutting_down_ || pending_.left_image; });
+      if (shutting_down_)
+        return;
+      std::swap(set, pending_);
+    }
+    processPair(set.left_image, set.right_image, set.left_info, set.right_info);
+  }
+}
+
+void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image,
+                                    const sensor_msgs::ImageConstPtr& right_image,
+                                    const sensor_msgs::CameraInfoConstPtr& left_info,
+                                    const sensor_msgs::CameraInfoConstPtr& right_info)
+{
   const auto start = std::chrono::steady_clock::now();
 
   // ---- checks: every failure drops the pair with its reason -----------------------------------
@@ -280,10 +341,21 @@ void DenseCloudNodelet::stereoCallback(const sensor_msgs::ImageConstPtr& left_im
     drop("image size mismatch", detail.str());
     return;
   }
+  // StereoCameraModel asserts (aborting the whole manager) unless both cameras share a frame and
+  // fx, fy, cy: check those first. The right camera's frame is irrelevant here (the cloud is in the
+  // left frame) and the dVRK gives each camera its own, so the model gets the left one.
+  const std::string rectified_pair_problem = checkRectifiedPair(*left_info, *right_info);
+  if (!rectified_pair_problem.empty())
+  {
+    drop("invalid camera_info", rectified_pair_problem);
+    return;
+  }
   image_geometry::StereoCameraModel model;
   try
   {
-    model.fromCameraInfo(*left_info, *right_info);
+    sensor_msgs::CameraInfo right_in_left_frame = *right_info;  // a few hundred bytes
+    right_in_left_frame.header.frame_id = left_info->header.frame_id;
+    model.fromCameraInfo(*left_info, right_in_left_frame);
   }
   catch (const std::exception& error)
   {
@@ -332,7 +404,6 @@ void DenseCloudNodelet::stereoCallback(const sensor_msgs::ImageConstPtr& left_im
   const bool want_image = left_image_pub_.getNumSubscribers() > 0;
   const bool want_info = left_info_pub_.getNumSubscribers() > 0;
 
-  std::lock_guard<std::mutex> processing_lock(processing_mutex_);
   int factor;
   {
     std::lock_guard<std::mutex> lock(config_mutex_);

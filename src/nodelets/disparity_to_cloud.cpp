@@ -2,12 +2,14 @@
 #include "softtrack/disparity_to_cloud.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <limits>
 #include <sstream>
 #include <vector>
 
+#include <opencv2/core/utility.hpp>
 #include <opencv2/imgproc.hpp>
 
 namespace softtrack
@@ -189,33 +191,38 @@ std::size_t disparityToCloud(const cv::Mat& disparity16, int16_t invalid_thresho
   const double fb16 = g.fx * g.baseline * 16.0;
   const double delta16 = g.delta_cx * 16.0;
   const double inv_fx = 1.0 / g.fx, inv_fy = 1.0 / g.fy;
-  std::size_t valid = 0;
-  for (int v = 0; v < disparity16.rows; ++v)
-  {
-    const int16_t* disparity_row = disparity16.ptr<int16_t>(v);
-    const uint8_t* color_row = left_color.ptr<uint8_t>(v);
-    uint8_t* point = out.data + v * out.row_step;
-    const double y_factor = (v - g.cy) * inv_fy;
-    for (int u = 0; u < disparity16.cols; ++u, point += out.point_step)
+  std::atomic<std::size_t> valid_total{ 0 };
+  // Rows are independent: split them over OpenCV's threads (the cloud is ~7 MB at 640x360).
+  cv::parallel_for_(cv::Range(0, disparity16.rows), [&](const cv::Range& rows) {
+    std::size_t valid = 0;
+    for (int v = rows.start; v < rows.end; ++v)
     {
-      float xyz[3] = { nan, nan, nan };
-      const int16_t raw = disparity_row[u];
-      const double shifted = raw - delta16;
-      if (raw >= invalid_threshold && shifted > 0.0)
+      const int16_t* disparity_row = disparity16.ptr<int16_t>(v);
+      const uint8_t* color_row = left_color.ptr<uint8_t>(v);
+      uint8_t* point = out.data + v * out.row_step;
+      const double y_factor = (v - g.cy) * inv_fy;
+      for (int u = 0; u < disparity16.cols; ++u, point += out.point_step)
       {
-        const double z = fb16 / shifted;
-        xyz[0] = static_cast<float>((u - g.cx) * inv_fx * z);
-        xyz[1] = static_cast<float>(y_factor * z);
-        xyz[2] = static_cast<float>(z);
-        ++valid;
+        float xyz[3] = { nan, nan, nan };
+        const int16_t raw = disparity_row[u];
+        const double shifted = raw - delta16;
+        if (raw >= invalid_threshold && shifted > 0.0)
+        {
+          const double z = fb16 / shifted;
+          xyz[0] = static_cast<float>((u - g.cx) * inv_fx * z);
+          xyz[1] = static_cast<float>(y_factor * z);
+          xyz[2] = static_cast<float>(z);
+          ++valid;
+        }
+        std::memcpy(point + out.xyz_offset, xyz, sizeof(xyz));
+        uint8_t bgra[4] = { 0, 0, 0, 255 };
+        pixelBgr(color_row, u, color_order, bgra);
+        std::memcpy(point + out.rgb_offset, bgra, sizeof(bgra));
       }
-      std::memcpy(point + out.xyz_offset, xyz, sizeof(xyz));
-      uint8_t bgra[4] = { 0, 0, 0, 255 };
-      pixelBgr(color_row, u, color_order, bgra);
-      std::memcpy(point + out.rgb_offset, bgra, sizeof(bgra));
     }
-  }
-  return valid;
+    valid_total += valid;
+  });
+  return valid_total;
 }
 
 cv::Mat disparityToDepth(const cv::Mat& disparity16, int16_t invalid_threshold,

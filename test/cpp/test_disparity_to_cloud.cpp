@@ -52,6 +52,19 @@ cv::Mat texture(cv::Size size, int seed)
   return noise;
 }
 
+/// The repository's folder: the workspace may link the package's files one by one, so follow
+/// package.xml's link (the data lives next to the repository, not next to the workspace).
+std::string repositoryRoot()
+{
+  const std::string package_xml = std::string(SOFTTRACK_SOURCE_DIR) + "/package.xml";
+  char* resolved = realpath(package_xml.c_str(), nullptr);
+  if (resolved == nullptr)
+    return SOFTTRACK_SOURCE_DIR;
+  std::string root(resolved);
+  free(resolved);
+  return root.substr(0, root.rfind('/'));
+}
+
 /// Median of the valid disparities (pixels) in columns >= first_column.
 double medianDisparity(const cv::Mat& disparity16, int16_t invalid, int first_column, double& valid_fraction)
 {
@@ -239,7 +252,7 @@ TEST(RealPair, SurgtPair0000AgainstReferenceDisparity)
   // The matcher path of the nodelet (~rectified true, downsampling 2, default settings) on a real
   // in-vivo pair. The reference is an estimate: the figures are printed, the bounds are loose sanity.
   const char* env = std::getenv("SOFTTRACK_DATA");
-  const std::string data = env ? env : std::string(SOFTTRACK_SOURCE_DIR) + "/../shared/data";
+  const std::string data = env ? env : repositoryRoot() + "/../shared/data";
   const std::string dir = data + "/surgt_stereo/";
   const cv::Mat left = cv::imread(dir + "left/0000.png", cv::IMREAD_COLOR);
   const cv::Mat right = cv::imread(dir + "right/0000.png", cv::IMREAD_COLOR);

@@ -25,6 +25,7 @@ BASELINE_M = 0.005
 DISPARITY_PX = 20  # at full resolution: plane depth = f B / d
 PLANE_DEPTH_M = FOCAL_PX * BASELINE_M / DISPARITY_PX  # 0.125 m
 FRAME_ID = "/stereo_left_optical"  # dVRK style: the cloud must come without the leading '/'
+RIGHT_FRAME_ID = "/stereo_right_optical"  # the dVRK gives each camera its own frame
 RATE_HZ = 10.0
 NS = "/stereo/"
 
@@ -44,10 +45,10 @@ def textured_plane_pair(seed=1):
     return as_bgr(left), as_bgr(right)
 
 
-def image_msg(array, stamp, encoding="bgr8"):
+def image_msg(array, stamp, encoding="bgr8", frame_id=FRAME_ID):
     msg = Image()
     msg.header.stamp = stamp
-    msg.header.frame_id = FRAME_ID
+    msg.header.frame_id = frame_id
     msg.height, msg.width = array.shape[:2]
     msg.encoding = encoding
     msg.step = array.strides[0]
@@ -59,7 +60,7 @@ def camera_info(stamp, right, focal=FOCAL_PX, baseline=BASELINE_M):
     """An ideal rectified camera (no distortion, R = I) of the pair."""
     msg = CameraInfo()
     msg.header.stamp = stamp
-    msg.header.frame_id = FRAME_ID
+    msg.header.frame_id = RIGHT_FRAME_ID if right else FRAME_ID
     msg.width, msg.height = WIDTH, HEIGHT
     msg.distortion_model = "plumb_bob"
     msg.D = [0.0] * 5
@@ -122,7 +123,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
             self.pub["right_info"].publish(ri)
             self.pub["left"].publish(image_msg(left, stamp, encoding))
             if publish_right:
-                self.pub["right"].publish(image_msg(right, right_stamp, encoding))
+                self.pub["right"].publish(image_msg(right, right_stamp, encoding, RIGHT_FRAME_ID))
             stamps.append(stamp)
             rate.sleep()
         time.sleep(0.3)  # let the last pair through before the next phase
@@ -161,6 +162,8 @@ class DenseCloudPlaneTest(unittest.TestCase):
                 left_info=camera_info(rospy.Time(), right=False, focal=0.0),
                 right_info=camera_info(rospy.Time(), right=True, focal=0.0)),
             "zero baseline": dict(right_info=camera_info(rospy.Time(), right=True, baseline=0.0)),
+            "left and right focal lengths differ": dict(
+                right_info=camera_info(rospy.Time(), right=True, focal=1.5 * FOCAL_PX)),
             # Half a frame period: no right stamp is ever within max_stamp_difference of a left one.
             "stamps half a frame apart": dict(right_offset=0.5 / RATE_HZ),
         }
@@ -194,8 +197,8 @@ class DenseCloudPlaneTest(unittest.TestCase):
         self.assertIsNotNone(d, "no dense cloud status on /diagnostics")
         for key in expected:
             self.assertGreaterEqual(int(d.get(key, 0)), 1, "%s not counted: %s" % (key, d))
-        # Both zero-focal and zero-baseline pairs are invalid camera_info.
-        self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 2)
+        # Zero focal length, zero baseline and unequal focal lengths are all invalid camera_info.
+        self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 3)
         self.assertGreaterEqual(int(d["processed pairs"]), good_clouds)
 
 
