@@ -16,11 +16,11 @@ import time
 import numpy as np
 
 
-def _report(label, times_s):
+def _report(label, times_s, cpu_s):
     t = np.asarray(times_s) * 1000.0
     med, p99 = float(np.median(t)), float(np.percentile(t, 99))
     print(f"{label}: median {med:.1f} ms/frame ({1000.0 / med:.1f} frames/s), p99 {p99:.1f} ms, "
-          f"over {len(t)} frames")
+          f"over {len(t)} frames; CPU {1000.0 * cpu_s / len(t):.0f} ms/frame (all threads)")
 
 
 def main(argv=None) -> int:
@@ -39,16 +39,23 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     scene = Scene(args.scenario, seed=0, frames=args.frames, width=width, height=height)
     print(f"scene set-up (texture, surface, AC): {time.perf_counter() - t0:.2f} s")
+    try:
+        load = os.getloadavg()[0]
+        print(f"load average (1 min) before: {load:.2f}  (other processes slow the figures down)")
+    except OSError:
+        pass
     times = []
+    cpu = time.process_time()
     for i in range(args.frames):
         t = time.perf_counter()
         scene.render(i)
         times.append(time.perf_counter() - t)
-    _report("render (stereo + ground truth)", times)
+    _report("render (stereo + ground truth)", times, time.process_time() - cpu)
     if not args.no_write:
         with tempfile.TemporaryDirectory() as out:
             writer = SceneWriter(scene, out)
             times = []
+            cpu = time.process_time()
             start = time.perf_counter()
             for i in range(args.frames):
                 t = time.perf_counter()
@@ -56,7 +63,7 @@ def main(argv=None) -> int:
                 times.append(time.perf_counter() - t)
             writer.close()
             total = time.perf_counter() - start
-        _report("render + write PNGs (left, right, depth)", times)
+        _report("render + write PNGs (left, right, depth)", times, time.process_time() - cpu)
         print(f"end to end: {args.frames / total:.1f} frames/s")
     scene.close()
     return 0

@@ -98,7 +98,12 @@ class SceneWriter:
             f.write("\n")
 
     def _png(self, path, image):
-        if not cv2.imwrite(path, image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        # Noisy 8-bit frames barely compress with LZ77: Huffman-only is faster and even smaller;
+        # smooth 16-bit depth compresses well with the default strategy.
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+        if image.dtype == np.uint8:
+            params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+        if not cv2.imwrite(path, image, params):
             raise OSError(f"cannot write {path}")
 
     def write(self, r: FrameResult) -> None:

@@ -24,7 +24,7 @@ from .texture import TextureFrame
 
 NOMINAL_DISTANCE_MM = 80.0  # at this light distance a surface facing the light has diffuse gain 1
 NEAREST_LIGHT_MM = 45.0
-NEWTON_ITERATIONS = 4
+NEWTON_ITERATIONS = 3  # converged to the grid interpolation's resolution (~0.01 mm) by then
 BUMP_MM = 0.6  # cell of the micro-relief (mm on the tissue)
 BUMP_SLOPE = 0.06  # its RMS slope
 
