@@ -70,7 +70,8 @@ struct MatcherSettings
   Algorithm algorithm = SGBM;
   int sgbm_mode = cv::StereoSGBM::MODE_SGBM_3WAY;  ///< MODE_SGBM, MODE_HH, MODE_SGBM_3WAY, MODE_HH4
   int min_disparity = 0;
-  int num_disparities = 64;   ///< rounded up to a multiple of 16
+  int num_disparities = 48;   ///< rounded up to a multiple of 16; 48 at half resolution of a
+                              ///< dVRK-like rig (f 1000-1120 px, B 4.1-4.5 mm) reaches 47-50 mm
   int block_size = 5;         ///< odd; BM needs >= 5
   int p1 = 0;                 ///< SGBM smoothness penalties; 0 = 8 * block_size^2
   int p2 = 0;                 ///< 0 = 32 * block_size^2

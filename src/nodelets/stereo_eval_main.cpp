@@ -110,8 +110,10 @@ int main(int argc, char** argv)
   matcher.compute(left_gray, right_gray, disparity16);
   const int16_t invalid_below = matcher.invalidThreshold();
 
-  std::printf("{\"width\": %d, \"height\": %d, \"factor\": %d, \"valid_fraction\": %.4f", size.width,
-              size.height, factor,
+  std::printf("{\"width\": %d, \"height\": %d, \"factor\": %d, \"min_disparity\": %d, "
+              "\"num_disparities\": %d, \"valid_fraction\": %.4f",
+              size.width, size.height, factor, matcher.settings().min_disparity,
+              matcher.settings().num_disparities,
               cv::countNonZero(disparity16 >= invalid_below) / static_cast<double>(size.area()));
   if (options.count("reference-disparity"))
   {

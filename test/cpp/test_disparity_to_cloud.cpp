@@ -13,6 +13,7 @@
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 
+#include "softtrack/DenseCloudConfig.h"
 #include "softtrack/disparity_to_cloud.h"
 
 namespace
@@ -237,6 +238,28 @@ TEST(Rectification, IdentityCalibrationEqualsAreaDownsampling)
   cv::Mat difference;
   cv::absdiff(rectified(cv::Rect(2, 2, 156, 116)), downsampled(cv::Rect(2, 2, 156, 116)), difference);
   EXPECT_LT(cv::mean(difference)[0], 1.5);
+}
+
+TEST(MatcherSettings, DefaultsAreTheDynamicReconfigureDefaults)
+{
+  // cfg/DenseCloud.cfg is what the nodelet starts with; the core's defaults (used by the tools and
+  // the real-pair check) must be the same numbers.
+  const softtrack::DenseCloudConfig cfg = softtrack::DenseCloudConfig::__getDefault__();
+  const softtrack::MatcherSettings core;
+  EXPECT_EQ(cfg.stereo_algorithm, static_cast<int>(core.algorithm));
+  EXPECT_EQ(cfg.sgbm_mode, core.sgbm_mode);
+  EXPECT_EQ(cfg.min_disparity, core.min_disparity);
+  EXPECT_EQ(cfg.disparity_range, core.num_disparities);
+  EXPECT_EQ(cfg.block_size, core.block_size);
+  EXPECT_EQ(cfg.P1, core.p1);
+  EXPECT_EQ(cfg.P2, core.p2);
+  EXPECT_EQ(cfg.disp12_max_diff, core.disp12_max_diff);
+  EXPECT_EQ(cfg.prefilter_cap, core.prefilter_cap);
+  EXPECT_EQ(cfg.prefilter_size, core.prefilter_size);
+  EXPECT_EQ(cfg.texture_threshold, core.texture_threshold);
+  EXPECT_EQ(cfg.uniqueness_ratio, core.uniqueness_ratio);
+  EXPECT_EQ(cfg.speckle_size, core.speckle_window_size);
+  EXPECT_EQ(cfg.speckle_range, core.speckle_range);
 }
 
 TEST(FrameId, LeadingSlashesStripped)
