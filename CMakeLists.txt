@@ -81,7 +81,8 @@ if(CATKIN_ENABLE_TESTING)
   # synthetic plane and on bad inputs (real master and nodelet manager).
   catkin_add_gtest(test_disparity_to_cloud test/cpp/test_disparity_to_cloud.cpp)
   target_include_directories(test_disparity_to_cloud PRIVATE ${PCL_INCLUDE_DIRS})
-  target_link_libraries(test_disparity_to_cloud softtrack_stereo_core ${OpenCV_LIBRARIES})
+  target_link_libraries(test_disparity_to_cloud softtrack_stereo_core ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+  add_dependencies(test_disparity_to_cloud ${PROJECT_NAME}_gencfg)
   target_compile_definitions(test_disparity_to_cloud PRIVATE
                              SOFTTRACK_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py
