@@ -1,5 +1,7 @@
 """softtrack suite: the summary figures, the averages and the target verdicts."""
 
+import json
+
 import pytest
 
 from softtrack.evaluation import suite
@@ -70,3 +72,35 @@ def test_step_time_table_totals_per_method():
     text = suite.step_time_table({"exp1/simulate": 2.0, "exp1/lk": 1.5, "exp2/simulate": 3.0,
                                   "exp2/lk": 2.5}, ["exp1", "exp2"], ["lk"], markdown=True)
     assert "| total | 5.0 | 4.0 |" in text
+
+
+def test_full_length_estimate_scales_with_the_simulator_defaults():
+    lengths = suite.default_frames()
+    if "exp1" not in lengths:
+        pytest.skip("the simulator is not installed")
+    text = suite.full_length_estimate({"exp1/simulate": 40.0, "exp1/lk": 20.0}, 40, ["exp1"])
+    assert f"{60.0 * lengths['exp1'] / 40 / 60:.0f} min" in text and "exp1" in text
+
+
+def test_suite_runs_simulate_track_baselines_and_evaluate(tmp_path, capsys):
+    """End to end on 4 frames of exp1: every step really runs, every run is scored."""
+    from softtrack.cli import main
+
+    if "exp1" not in suite.default_frames():
+        pytest.skip("the simulator is not installed")
+    markdown = tmp_path / "results.md"
+    status = main(["suite", "--out", str(tmp_path / "out"), "--frames", "4", "--scenarios",
+                   "exp1", "--methods", "realtime,lk,csrt", "--markdown", str(markdown)])
+    printed = capsys.readouterr().out
+    assert status == 0, printed
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["failures"] == []
+    for method in ("realtime", "lk", "csrt"):
+        run = summary["rows"]["exp1"][method]
+        assert run["frames"] == 4
+        assert (tmp_path / "out" / "exp1" / method / "report" / "report.md").exists()
+    assert [c["key"] for c in summary["targets"]] == [t[0] for t in suite.TARGETS]
+    text = markdown.read_text()
+    assert "| exp1 | csrt |" in text and "## Targets" in text and "Python" in text
+    assert "estimated wall time at the default lengths" in text
+    assert "PASS" in printed or "FAIL" in printed

@@ -185,7 +185,7 @@ def targets_table(checks, markdown=False) -> str:
         value = check["value"]
         if isinstance(value, str):
             return value
-        return fmt(value, 3 if isinstance(value, float) and value < 10 else 1)
+        return fmt(value, 3 if check["key"].startswith(("mean_jaccard", "f1")) else 1)
 
     return table(("target (realtime mode, strict rule, over the scenarios)", "measured",
                   "verdict"),
@@ -269,6 +269,27 @@ def write_markdown(path: Path, summary: dict) -> None:
     path.write_text("\n".join(lines))
 
 
+def default_frames() -> Dict[str, int]:
+    """The simulator's default length of each scenario ({} if the simulator is not there)."""
+    try:
+        from softtrack.sim.scenarios import SCENARIOS as SIMULATED
+    except ImportError:
+        return {}
+    return {name: scenario.default_frames for name, scenario in SIMULATED.items()}
+
+
+def full_length_estimate(step_seconds: Dict[str, float], frames: int, scenarios) -> Optional[str]:
+    """Wall time the suite would take at the simulator's default lengths, scaling each step
+    linearly with the number of frames (start-up costs make this a slight over-estimate)."""
+    lengths = default_frames()
+    if not lengths or not all(s in lengths for s in scenarios):
+        return None
+    total = sum(seconds * lengths[key.split("/")[0]] / frames
+                for key, seconds in step_seconds.items())
+    return (f"estimated wall time at the default lengths"
+            f" ({', '.join(f'{s} {lengths[s]}' for s in scenarios)} frames): {total / 60:.0f} min")
+
+
 def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, methods: str,
               markdown_path: Optional[str]) -> int:
     """The whole benchmark; returns 0 when every step ran, 1 when some failed (summary anyway)."""
@@ -282,6 +303,11 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
                         f" choose from {', '.join(METHODS)}")
     if not scenario_list:
         raise UserError("--scenarios: none given")
+    known = default_frames()
+    unknown = [s for s in scenario_list if known and s not in known]
+    if unknown:
+        raise UserError(f"--scenarios: unknown {', '.join(unknown)}; choose from"
+                        f" {', '.join(known)}")
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         log = (out_dir / "suite.log").open("w")
@@ -295,7 +321,9 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
     for scenario in scenario_list:
         rows[scenario] = {}
         data = out_dir / scenario / "data"
-        command = ["simulate", scenario, "--out", str(data), "--seed", str(seed)]
+        # --force: a rerun of the suite overwrites the scenes of the previous one
+        command = ["simulate", scenario, "--out", str(data), "--seed", str(seed), "--force",
+                   "--quiet"]
         if frames:
             command += ["--frames", str(frames)]
         print(f"[suite] {scenario}: simulate", file=sys.stderr, flush=True)
@@ -351,8 +379,9 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
         "seed": seed, "scenarios": scenario_list, "methods": method_list,
         "frames_note": (f"{frames} (reduced with --frames)" if frames else "simulator default")
         + (f"; frames tracked: {', '.join(map(str, frame_counts))}" if frame_counts else ""),
-        "wall_s": wall, "step_seconds": step_seconds, "rows": rows, "average": average,
-        "targets": checks, "failures": failures,
+        "wall_s": wall, "step_seconds": step_seconds,
+        "estimate": full_length_estimate(step_seconds, frames, scenario_list) if frames else None,
+        "rows": rows, "average": average, "targets": checks, "failures": failures,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, default=str))
     markdown = Path(markdown_path) if markdown_path else out_dir / "results.md"
@@ -366,5 +395,6 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
     print(THESIS_REFERENCE)
     for failure in failures:
         print(f"failed: {failure}")
-    print(f"\nwall time {wall:.0f} s on {summary['machine']}; report: {markdown}")
+    print(f"\nwall time {wall:.0f} s on {summary['machine']}"
+          + (f"; {summary['estimate']}" if summary["estimate"] else "") + f"; report: {markdown}")
     return 1 if failures else 0
