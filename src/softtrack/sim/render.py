@@ -25,6 +25,7 @@ from .texture import TextureFrame
 NOMINAL_DISTANCE_MM = 80.0  # at this light distance a surface facing the light has diffuse gain 1
 NEAREST_LIGHT_MM = 45.0
 NEWTON_ITERATIONS = 3  # converged to the grid interpolation's resolution (~0.01 mm) by then
+MULT_ONE = 4096.0  # fixed-point 1.0 of the shading multiplier
 BUMP_MM = 0.6  # cell of the micro-relief (mm on the tissue)
 BUMP_SLOPE = 0.06  # its RMS slope
 
@@ -98,6 +99,7 @@ class Renderer:
         self.smoke_noise = np.ascontiguousarray(smoke[256:768, 256:768])
         self.noise_bank = rng.standard_normal((rig.height + 64, rig.width + 64, 3),
                                               dtype=np.float32)
+        self._noise_cache = {}
         # Micro-relief of wet tissue, fixed to the material: it breaks the specular highlight into
         # glints and makes it slide over the texture as the view changes.
         bw, bh = int(tex_frame.width * tex_frame.texel_mm / BUMP_MM), int(tex_frame.height * tex_frame.texel_mm / BUMP_MM)
@@ -182,8 +184,12 @@ class Renderer:
         s = np.where(hit, (-half_b - np.sqrt(np.where(hit, disc, 0.0))) / qa, closest_s)
         t = m_ax + s * d_ax
         dist = np.sqrt(dist2)
-        coverage = np.clip(0.5 + (cyl.radius - dist) * px_per_mm_at_1mm / np.maximum(s, 1.0), 0.0, 1.0)
-        coverage *= (s > 1.0) & (t >= 0.0) & (t <= length)
+        nodes_per_mm = px_per_mm_at_1mm / np.maximum(s, 1.0)
+        coverage = np.clip(0.5 + (cyl.radius - dist) * nodes_per_mm, 0.0, 1.0)
+        # The flat ends fade over one node too (the axial distance is foreshortened, but it is
+        # only anti-aliasing).
+        coverage *= np.clip(0.5 + np.minimum(t, length - t) * nodes_per_mm, 0.0, 1.0)
+        coverage *= s > 1.0
         radial = m + s[:, None] * d - t[:, None] * axis
         normal = radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-6)
         return coverage.astype(np.float32), s.astype(np.float32), normal
@@ -284,14 +290,18 @@ class Renderer:
         tmap = np.stack([(u - tf.u0) / tf.texel_mm, (v - tf.v0) / tf.texel_mm], -1).astype(np.float32)
         albedo = cv2.remap(tex, self.upsample(tmap), None, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REFLECT_101)
-        image = cv2.multiply(albedo, self.upsample(mult.astype(np.float32)), dtype=cv2.CV_32F)
-        image = cv2.add(image, self.upsample(add.astype(np.float32)))
+        # Full-resolution compositing in integers (saturating, like a sensor): albedo x shading in
+        # 1/4096 steps, plus the additive light (highlights, instrument, smoke) in grey levels.
+        mult16 = np.clip(np.rint(mult * MULT_ONE), 0, 65535).astype(np.uint16)
+        add8 = np.clip(np.rint(add), 0, 255).astype(np.uint8)
+        image = cv2.multiply(albedo, self.upsample(mult16), scale=1.0 / MULT_ONE, dtype=cv2.CV_8U)
+        image = cv2.add(image, self.upsample(add8))
         image = _motion_blur(image, effects.blur_px)
         if effects.noise_sigma > 0:
+            up, down = self._noise_banks(effects.noise_sigma)
             ox, oy = effects.noise_offset
-            noise = self.noise_bank[oy:oy + self.rig.height, ox:ox + self.rig.width]
-            image = cv2.scaleAdd(noise, float(effects.noise_sigma), image)
-        image = cv2.convertScaleAbs(image)  # rounds and saturates; |.| only folds noise below 0
+            window = (slice(oy, oy + self.rig.height), slice(ox, ox + self.rig.width))
+            image = cv2.subtract(cv2.add(image, up[window]), down[window])
         depth = None
         if want_depth:
             depth = self.upsample(s)
@@ -304,6 +314,16 @@ class Renderer:
                 depth = np.where(cover_full >= 0.5, self.upsample(inst_d), depth)
         return ViewBuffers(image=image, depth=depth, uv=np.stack([u, v], -1), tissue_depth=s,
                            instrument=inst, smoke=smoke)
+
+    def _noise_banks(self, sigma: float):
+        """Positive and negative parts (uint8) of the noise bank at ``sigma`` (rounded to 0.25)."""
+        level = max(1, int(round(sigma * 4)))
+        banks = self._noise_cache.get(level)
+        if banks is None:
+            noise = np.rint(self.noise_bank * (level / 4.0))
+            banks = (np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8))
+            self._noise_cache[level] = banks
+        return banks
 
     def _smoke(self, effects: Effects) -> Optional[np.ndarray]:
         if effects.smoke_density <= 0:
@@ -346,12 +366,9 @@ def _shade(points, normal, eye, light, albedo, specular, shininess, ambient):
             + 255.0 * specular * spec[:, None]).astype(np.float32)
 
 
-def _motion_blur(image: np.ndarray, blur_px) -> np.ndarray:
-    """Average along the image motion during the exposure (a line kernel), if it is > 1.5 px."""
-    bx, by = float(blur_px[0]), float(blur_px[1])
+def _line_kernel(bx: float, by: float) -> np.ndarray:
+    """Normalised kernel averaging along the segment from -(bx, by)/2 to +(bx, by)/2 (pixels)."""
     length = float(np.hypot(bx, by))
-    if length < 1.5:
-        return image
     size = int(np.ceil(length)) | 1
     kernel = np.zeros((size, size), np.float32)
     c = size // 2
@@ -365,5 +382,21 @@ def _motion_blur(image: np.ndarray, blur_px) -> np.ndarray:
                           (1, 1, fx * fy)):
             if 0 <= x0 + dx < size and 0 <= y0 + dy < size:
                 kernel[y0 + dy, x0 + dx] += w
-    kernel /= kernel.sum()
-    return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT_101)
+    return kernel / kernel.sum()
+
+
+def _motion_blur(image: np.ndarray, blur_px) -> np.ndarray:
+    """Average along the image motion during the exposure, if it is > 1.5 px.
+
+    Beyond 9 px the box is replaced by two passes of a box 1/sqrt(2) as long (same spread, a
+    smoother profile): OpenCV's direct filtering is much faster than its DFT path for big kernels.
+    """
+    bx, by = float(blur_px[0]), float(blur_px[1])
+    length = float(np.hypot(bx, by))
+    if length < 1.5:
+        return image
+    passes = 1 if length <= 9.0 else 2
+    kernel = _line_kernel(bx / np.sqrt(passes), by / np.sqrt(passes))
+    for _ in range(passes):
+        image = cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT_101)
+    return image

@@ -18,6 +18,7 @@ from .texture import paint_polygon, tissue_texture
 
 FPS = 25.0
 SHUTTER_S = 0.5 / FPS  # 180-degree shutter: motion blur integrates half the frame interval
+MAX_BLUR_PX = 14.0  # longer blurs are capped (and the filter stays in OpenCV's fast direct path)
 AC_VERTICES = 20
 AC_DIAMETER_FRACTION = 0.17  # of the image width, at frame 0
 SMOKE_OCCLUDES = 0.7  # smoke opacity above which the tissue counts as hidden
@@ -226,8 +227,8 @@ class Scene:
         if not np.all(np.isfinite(v)):
             return (0.0, 0.0)
         length = float(np.hypot(*v))
-        if length > 25.0:
-            v = v * (25.0 / length)
+        if length > MAX_BLUR_PX:
+            v = v * (MAX_BLUR_PX / length)
         return (float(v[0]), float(v[1]))
 
     # -- rendering ---------------------------------------------------------------------------------
