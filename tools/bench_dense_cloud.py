@@ -78,7 +78,7 @@ def pipelines():
     sip_remaps = INPUT_REMAPS + ["left/image_rect:=%s/left/image_raw" % NS,
                                  "right/image_rect:=%s/right/image_raw" % NS,
                                  "left/image_rect_color:=%s/left/image_raw" % NS]
-    runs = [("softtrack default (raw input, half resolution 640x360, SGBM 3-way, 64 disp)",
+    runs = [("softtrack defaults (raw input, half resolution 640x360, SGBM 3-way, 48 disp)",
              [("softtrack/DenseCloudNodelet", "/st_default/dense_cloud", softtrack_raw, {})])]
     for algorithm, settings in (("bm", EQUAL_BM), ("sgbm", EQUAL_SGBM)):
         label = "%s full 1280x720, %d disp" % (algorithm.upper(), settings["disparities"])
@@ -244,6 +244,7 @@ def run_pipeline(label, nodelets, frames, rate_hz, speed):
     result["cpu_percent"] = 100.0 * (cpu_end[1] - cpu_start[1]) / (cpu_end[0] - cpu_start[0])
     result["player_cpu_percent"] = 100.0 * (player_end - player_start) / (cpu_end[0] - cpu_start[0])
     result["diagnostics"] = diagnostics
+    result["load_average"] = os.getloadavg()[0]  # other work on the machine skews the figures
     return result
 
 
@@ -277,8 +278,9 @@ def main(argv=None):
             results.append(r)
             if "hz" in r:
                 print("%-80s %6.1f Hz  latency median %6.1f ms  p99 %6.1f ms  clouds %d/%d  CPU %3.0f %% "
-                      "(player %3.0f %%)" % (label, r["hz"], r["latency_median_ms"], r["latency_p99_ms"],
-                                           r["clouds"], r["pairs"], r["cpu_percent"], r["player_cpu_percent"]),
+                      "(player %3.0f %%)  load %.1f" % (label, r["hz"], r["latency_median_ms"], r["latency_p99_ms"],
+                                                     r["clouds"], r["pairs"], r["cpu_percent"],
+                                                     r["player_cpu_percent"], r["load_average"]),
                       flush=True)
             if r["diagnostics"]:
                 print("    nodelet diagnostics: %s" % ", ".join(

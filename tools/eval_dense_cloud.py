@@ -3,8 +3,8 @@
 """Depth accuracy of the dense-cloud matcher on a simulator scene (`softtrack simulate`).
 
 For the chosen frames of SCENE_DIR, runs softtrack_stereo_eval (the C++ core of
-softtrack/DenseCloudNodelet, its ~rectified path: downsample, grey, match, depth; the simulator's
-pairs are rectified) and compares the depth with the ground-truth depth of the left view, both at
+softtrack/DenseCloudNodelet: rectify/downsample as the nodelet's raw or ~rectified path, grey, match,
+depth) and compares the depth with the ground-truth depth of the left view, both at
 the working resolution (GT: mean over each factor x factor block, blocks with a hole skipped).
 
 Counted pixels: ground-truth depth within [--near-mm, --far-mm]. Printed per frame and overall:
@@ -57,6 +57,9 @@ def main(argv=None):
     parser.add_argument("--frames", default="", help="comma-separated frame indices (default: 5 spread over the scene)")
     parser.add_argument("--factor", type=int, default=2, help="downsampling factor (nodelet default 2)")
     parser.add_argument("--num-disparities", type=int, help="default: the nodelet's (cfg/DenseCloud.cfg)")
+    parser.add_argument("--path", choices=("raw", "rectified"), default="raw",
+                        help="the nodelet's input path: raw (default; remap to the working resolution) or "
+                             "rectified (~rectified true; area downsampling)")
     parser.add_argument("--near-mm", type=float, default=50.0)
     parser.add_argument("--far-mm", type=float, default=150.0)
     parser.add_argument("--exe", default=DEFAULT_EXE, help="softtrack_stereo_eval (built by make workspace)")
@@ -70,6 +73,7 @@ def main(argv=None):
         with open(os.path.join(args.scene, "scene.json")) as f:
             scene = json.load(f)
         fx, baseline_mm = float(scene["fx"]), 1000.0 * float(scene["baseline_m"])
+        cx, cy = float(scene["cx"]), float(scene["cy"])
         unit_mm = 1000.0 * float(scene["depth"]["unit_m"])
     except (OSError, ValueError, KeyError) as error:
         return fail("%s is not a simulator scene (%s)" % (args.scene, error))
@@ -94,8 +98,9 @@ def main(argv=None):
             if truth_raw is None or not os.path.isfile(left) or not os.path.isfile(right):
                 return fail("frame %d missing in %s" % (i, args.scene))
             depth_path = os.path.join(tmp, "depth.tiff")
-            command = [args.exe, left, right, "--fx", repr(fx), "--baseline", repr(baseline_mm / 1000.0),
-                       "--factor", str(args.factor), "--depth-out", depth_path]
+            command = [args.exe, left, right, "--fx", repr(fx), "--cx", repr(cx), "--cy", repr(cy),
+                       "--baseline", repr(baseline_mm / 1000.0), "--factor", str(args.factor),
+                       "--path", args.path, "--depth-out", depth_path]
             if args.num_disparities:
                 command += ["--num-disparities", str(args.num_disparities)]
             run = subprocess.run(command, capture_output=True, text=True)
@@ -122,9 +127,9 @@ def main(argv=None):
     valid = totals["valid_matchable"] / max(totals["matchable"], 1)
     valid_all = totals["valid_counted"] / totals["counted"]
     ok = median <= 1.0 and valid >= 0.9
-    print("overall (%s, %d frames, factor %d, %d disparities): median |dz| %.3f mm (p90 %.3f mm), valid %.1f %% of matchable "
+    print("overall (%s, %d frames, %s path, factor %d, %d disparities): median |dz| %.3f mm (p90 %.3f mm), valid %.1f %% of matchable "
           "pixels, %.1f %% of all pixels in range -> %s (targets: median <= 1 mm, valid >= 90 %%)"
-          % (scene.get("scenario", "?"), len(frames), args.factor, used["num_disparities"], median, p90, 100 * valid, 100 * valid_all,
+          % (scene.get("scenario", "?"), len(frames), args.path, args.factor, used["num_disparities"], median, p90, 100 * valid, 100 * valid_all,
              "PASS" if ok else "FAIL"))
     return 0 if ok else 1
 

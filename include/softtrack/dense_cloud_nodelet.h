@@ -67,6 +67,7 @@ private:
   bool rectified_input_ = false;
   bool approximate_sync_ = true;
   double max_stamp_difference_ = 0.02;
+  double inter_message_lower_bound_ = 0.02;
   int queue_size_ = 5;
   int sync_queue_size_ = 10;
   double sync_check_period_ = 5.0;

@@ -116,6 +116,7 @@ void DenseCloudNodelet::onInit()
   private_nh.param("rectified", rectified_input_, false);
   private_nh.param("approximate_sync", approximate_sync_, true);
   private_nh.param("max_stamp_difference", max_stamp_difference_, 0.02);
+  private_nh.param("inter_message_lower_bound", inter_message_lower_bound_, 0.02);
   private_nh.param("queue_size", queue_size_, 5);
   private_nh.param("sync_queue_size", sync_queue_size_, 10);
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
@@ -136,6 +137,10 @@ void DenseCloudNodelet::onInit()
         right_info_sub_);
     approximate_sync_filter_->registerCallback(
         boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
+    // Without a lower bound on the inter-message period, ApproximateTime holds each set until the
+    // next frame arrives on every topic (one frame of latency) to be sure no better match comes.
+    if (inter_message_lower_bound_ > 0.0)
+      approximate_sync_filter_->setInterMessageLowerBound(ros::Duration(inter_message_lower_bound_));
   }
   else
   {

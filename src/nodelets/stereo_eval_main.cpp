@@ -1,9 +1,12 @@
-// softtrack_stereo_eval: one rectified stereo pair through the dense-cloud core, exactly as the
-// DenseCloud nodelet does with ~rectified true (downsample, grey, match, depth). Prints one JSON line
+// softtrack_stereo_eval: one rectified stereo pair through the dense-cloud core, as the DenseCloud
+// nodelet does: --path raw (default, the nodelet's default: remap tables built from an ideal
+// rectified camera straight to the working resolution) or --path rectified (~rectified true: area
+// downsampling); then grey, match, depth. Prints one JSON line
 // with the valid fraction and, given a reference disparity, end-point error and bad-pixel rate;
 // optionally writes the depth map (32-bit float TIFF, NaN = unknown) for tools/eval_dense_cloud.py.
 //
-// softtrack_stereo_eval LEFT.png RIGHT.png --fx F --baseline B [--delta-cx D] [--factor 2]
+// softtrack_stereo_eval LEFT.png RIGHT.png --fx F --cx CX --cy CY --baseline B [--delta-cx D]
+//     [--factor 2] [--path raw|rectified]
 //     [--reference-disparity REF.png] [--depth-out DEPTH.tiff] [--algorithm bm|sgbm]
 //     [--num-disparities N] [--block-size N] [--uniqueness N] [--speckle-size N] [--speckle-range N]
 #include <cstdio>
@@ -23,7 +26,8 @@ namespace
 int usage(const std::string& message)
 {
   std::cerr << "softtrack_stereo_eval: error: " << message << "\n"
-            << "usage: softtrack_stereo_eval LEFT RIGHT --fx F --baseline B [--delta-cx D] [--factor N]\n"
+            << "usage: softtrack_stereo_eval LEFT RIGHT --fx F --cx CX --cy CY --baseline B [--delta-cx D]\n"
+               "       [--factor N] [--path raw|rectified]\n"
                "       [--reference-disparity PNG] [--depth-out TIFF] [--algorithm bm|sgbm]\n"
                "       [--num-disparities N] [--block-size N] [--uniqueness N] [--speckle-size N]\n"
                "       [--speckle-range N]\n";
@@ -57,8 +61,8 @@ int main(int argc, char** argv)
   if (positional.size() != 2)
     return usage("expected LEFT and RIGHT image paths");
 
-  std::map<std::string, double> numbers = { { "fx", 0.0 }, { "baseline", 0.0 }, { "delta-cx", 0.0 },
-                                            { "factor", 2.0 } };
+  std::map<std::string, double> numbers = { { "fx", 0.0 }, { "cx", 0.0 }, { "cy", 0.0 }, { "baseline", 0.0 },
+                                            { "delta-cx", 0.0 }, { "factor", 2.0 } };
   softtrack::MatcherSettings settings;
   std::map<std::string, int*> matcher_options = { { "num-disparities", &settings.num_disparities },
                                                   { "block-size", &settings.block_size },
@@ -68,7 +72,7 @@ int main(int argc, char** argv)
   for (const auto& option : options)
   {
     double value = 0.0;
-    if (option.first == "reference-disparity" || option.first == "depth-out")
+    if (option.first == "reference-disparity" || option.first == "depth-out" || option.first == "path")
       continue;
     if (option.first == "algorithm")
     {
@@ -98,11 +102,30 @@ int main(int argc, char** argv)
   if (left.size() != right.size())
     return usage("left and right images have different sizes");
 
-  // The nodelet's ~rectified path: downsample each image, match on grey.
   const cv::Size size = softtrack::downsampledSize(left.size(), factor);
   cv::Mat left_small(size, left.type()), right_small(size, right.type());
-  softtrack::downsampleImage(left, factor, left_small);
-  softtrack::downsampleImage(right, factor, right_small);
+  const std::string path = options.count("path") ? options["path"] : "raw";
+  if (path == "rectified")
+  {
+    // The nodelet with ~rectified true: area downsampling.
+    softtrack::downsampleImage(left, factor, left_small);
+    softtrack::downsampleImage(right, factor, right_small);
+  }
+  else if (path == "raw")
+  {
+    // The nodelet's default: remap tables from camera_info (here an ideal rectified camera:
+    // D = 0, R = I, K = P) straight to the working resolution.
+    const cv::Matx33d k(numbers["fx"], 0, numbers["cx"], 0, numbers["fx"], numbers["cy"], 0, 0, 1);
+    const cv::Matx34d p(numbers["fx"], 0, numbers["cx"], 0, 0, numbers["fx"], numbers["cy"], 0, 0, 0, 1, 0);
+    if (!(numbers["fx"] > 0))
+      return usage("--path raw needs --fx (and --cx, --cy)");
+    const softtrack::RectifyMaps maps = softtrack::buildRectifyMaps(
+        k, cv::Mat::zeros(1, 5, CV_64F), cv::Matx33d::eye(), p, left.size(), factor);
+    softtrack::rectifyImage(left, maps, left_small);
+    softtrack::rectifyImage(right, maps, right_small);
+  }
+  else
+    return usage("--path must be raw or rectified");
   cv::Mat left_gray, right_gray, disparity16;
   cv::cvtColor(left_small, left_gray, cv::COLOR_BGR2GRAY);
   cv::cvtColor(right_small, right_gray, cv::COLOR_BGR2GRAY);
