@@ -61,3 +61,11 @@ suite:
 
 clean:
 	rm -rf build
+
+# Dense stereo cloud: softtrack/DenseCloudNodelet vs stereo_image_proc on the same 1280x720 bag
+# (made once from the SurgT pairs); prints Hz and latency (median, p99). See docs/dense_cloud.md.
+# (ROS's setup.bash reads unset variables, hence set +u.)
+.PHONY: bench-cloud
+bench-cloud:
+	test -f $(ROOT)/build/bench/stereo_1280x720.bag || $(PY) tools/make_stereo_bag.py
+	set +u && $(ROSENV) && $(PY) tools/bench_dense_cloud.py $(BENCH_CLOUD_ARGS)
