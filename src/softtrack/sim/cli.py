@@ -87,7 +87,6 @@ def run(args) -> int:
             raise UserError("--bag needs ROS 1's rosbag and sensor_msgs Python packages") from None
     _prepare_out(args.out, args.force)
     from .output import simulate
-    from .scene import Scene  # noqa: F401  (import errors surface before any work)
 
     start = time.perf_counter()
     counts = {}
