@@ -147,7 +147,10 @@ def register(subparsers) -> None:
     suite = subparsers.add_parser(
         "suite", help="benchmark: simulate -> track -> evaluate over scenarios and methods",
         description="Run every scenario with the tracker (realtime and thesis modes) and the"
-                    " baselines, evaluate each run, print a summary with the issue's targets.")
+                    " baselines, evaluate each run, print a summary with the issue's targets"
+                    " (pass/fail).  Steps run one after another; a step that fails is reported"
+                    " and the rest still run.  Exit status 0 when every step ran (whatever the"
+                    " targets say), 1 when some step failed, 2 on bad options.")
     suite.add_argument("--out", default="suite-out", metavar="DIR",
                        help="working folder (default suite-out)")
     suite.add_argument("--frames", type=_positive_int, metavar="N",
