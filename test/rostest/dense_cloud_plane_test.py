@@ -18,6 +18,7 @@ import rospy
 import rostest
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from stereo_msgs.msg import DisparityImage
 
 WIDTH, HEIGHT = 640, 480
 FOCAL_PX = 500.0
@@ -91,6 +92,11 @@ class DenseCloudPlaneTest(unittest.TestCase):
         }
         rospy.Subscriber(NS + "points2", PointCloud2, self.clouds.append, queue_size=50)
         rospy.Subscriber(NS + "left/image_rect_color", Image, self.rect_images.append, queue_size=50)
+        self.disparities, self.rect_infos = [], []
+        rospy.Subscriber(NS + "disparity", DisparityImage, self.disparities.append, queue_size=50)
+        rospy.Subscriber(NS + "left/camera_info_rect", CameraInfo, self.rect_infos.append, queue_size=50)
+        # dense_cloud_exact.test: ExactTime (~approximate_sync false) on ~rectified input.
+        self.exact = rospy.get_param("~exact_sync", False)
         rospy.Subscriber("/diagnostics", DiagnosticArray, self.on_diagnostics, queue_size=50)
         self.left, self.right = textured_plane_pair()
         # The nodelet subscribes lazily, once our subscription to its outputs is seen.
@@ -152,6 +158,19 @@ class DenseCloudPlaneTest(unittest.TestCase):
         rect = [m for m in self.rect_images if m.header.stamp == got[-1].header.stamp]
         self.assertTrue(rect, "no left/image_rect_color for the cloud's pair")
         self.assertEqual((rect[0].width, rect[0].height), (got[-1].width, got[-1].height))
+        # The camera_info of that image describes the half-resolution rectified camera.
+        info = [m for m in self.rect_infos if m.header.stamp == got[-1].header.stamp]
+        self.assertTrue(info, "no left/camera_info_rect for the cloud's pair")
+        self.assertEqual((info[0].width, info[0].height), (WIDTH // 2, HEIGHT // 2))
+        self.assertAlmostEqual(info[0].P[0], FOCAL_PX / 2)
+        self.assertAlmostEqual(info[0].P[2], ((WIDTH - 1) / 2.0 + 0.5) / 2 - 0.5)
+        disparity = [m for m in self.disparities if m.header.stamp == got[-1].header.stamp]
+        self.assertTrue(disparity, "no disparity image for the cloud's pair")
+        d = disparity[0]
+        values = np.frombuffer(d.image.data, np.float32).reshape(d.image.height, d.image.width)[:, 40:]
+        self.assertAlmostEqual(float(np.median(values[values >= d.min_disparity])), DISPARITY_PX / 2.0,
+                               delta=0.1)
+        self.assertAlmostEqual(d.f * d.T / (DISPARITY_PX / 2.0), PLANE_DEPTH_M, places=6)
 
         narrow = np.ascontiguousarray(self.right[:, :WIDTH - 16])
         gray16 = np.zeros((HEIGHT, WIDTH), np.uint16)
@@ -167,6 +186,12 @@ class DenseCloudPlaneTest(unittest.TestCase):
             # Half a frame period: no right stamp is ever within max_stamp_difference of a left one.
             "stamps half a frame apart": dict(right_offset=0.5 / RATE_HZ),
         }
+        expected = ["dropped: image size mismatch", "dropped: unsupported encoding",
+                    "dropped: invalid camera_info", "dropped: not synchronized",
+                    "dropped: inputs never synchronized"]
+        if self.exact:  # ExactTime never pairs unequal stamps: the watchdog reports them
+            phases = {"stamps half a frame apart": phases["stamps half a frame apart"]}
+            expected = ["dropped: inputs never synchronized"]
         bad = []
         for name, inputs in phases.items():
             stamps = self.publish_phase(1.0, **inputs)
@@ -182,9 +207,6 @@ class DenseCloudPlaneTest(unittest.TestCase):
         self.assert_plane(got[-1])
 
         # Diagnostics count each kind of drop (published about once a second).
-        expected = ["dropped: image size mismatch", "dropped: unsupported encoding",
-                    "dropped: invalid camera_info", "dropped: not synchronized",
-                    "dropped: inputs never synchronized"]
         good_clouds = len(self.clouds_with(good + good_again))
         deadline = time.time() + 5.0
         while time.time() < deadline:
@@ -197,8 +219,8 @@ class DenseCloudPlaneTest(unittest.TestCase):
         self.assertIsNotNone(d, "no dense cloud status on /diagnostics")
         for key in expected:
             self.assertGreaterEqual(int(d.get(key, 0)), 1, "%s not counted: %s" % (key, d))
-        # Zero focal length, zero baseline and unequal focal lengths are all invalid camera_info.
-        self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 3)
+        if not self.exact:  # zero focal length, zero baseline, unequal focal lengths
+            self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 3)
         self.assertGreaterEqual(int(d["processed pairs"]), good_clouds)
 
 
