@@ -93,3 +93,9 @@ def ensure_edges(p: Processed, config: TrackerConfig) -> np.ndarray:
     if p.edges is None:
         p.edges = enhanced_edges(p.gray, config.canny_low, config.canny_high)
     return p.edges
+
+
+def feature_image(p: Processed, config: TrackerConfig) -> np.ndarray:
+    """The image features are detected and described on: the enhanced edges (the thesis) or the
+    equalized gray image (``config.feature_image``)."""
+    return ensure_edges(p, config) if config.feature_image == "edges" else p.gray

@@ -82,8 +82,11 @@ def default_polygon(out_size: Tuple[int, int]) -> np.ndarray:
 
 def make_sequence(n_frames: int, motion: Optional[Motion] = None,
                   blackouts: Sequence[Tuple[int, int]] = (), source: Optional[np.ndarray] = None,
-                  polygon: Optional[np.ndarray] = None, noise: float = 2.0, seed: int = 0) -> Sequence_:
-    """Frames of ``source`` under ``motion``; frames in [start, stop) of ``blackouts`` are black."""
+                  polygon: Optional[np.ndarray] = None, noise: float = 2.0, seed: int = 0,
+                  occluders: Sequence[Tuple[int, int, Tuple[int, int, int, int]]] = ()) -> Sequence_:
+    """Frames of ``source`` under ``motion``; frames in [start, stop) of ``blackouts`` are black;
+    ``occluders`` (start, stop, (x0, y0, x1, y1)) paint a flat, instrument-gray box over frames
+    [start, stop) (the truth is still the tissue's polygon underneath)."""
     motion = motion or Motion()
     src = tissue_image() if source is None else source
     sh, sw = src.shape[:2]
@@ -100,6 +103,9 @@ def make_sequence(n_frames: int, motion: Optional[Motion] = None,
             ht = motion.homography((sw, sh), t)
             img = cv2.warpPerspective(src, ht, motion.out_size, flags=cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REFLECT)
+            for a, b, (x0, y0, x1, y1) in occluders:
+                if a <= t < b:
+                    img[y0:y1, x0:x1] = (150, 150, 155)
             if noise > 0:
                 img = cv2.add(img, rng.normal(0, noise, img.shape).astype(np.int16), dtype=cv2.CV_8U)
         frames.append(img)

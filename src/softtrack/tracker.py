@@ -34,8 +34,9 @@ from softtrack import geometry
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector
 from softtrack.model_buffer import ModelBuffer, Template, make_template
-from softtrack.preprocess import Processed, ensure_edges, preprocess
+from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.reinit import ReinitOutcome, reinitialize
+from softtrack.scene_motion import SceneMotion
 
 INIT, TRACKING, REINIT = "init", "tracking", "reinit"
 
@@ -118,6 +119,8 @@ class Tracker:
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                                   self.config.lk_max_iterations, 0.01))
         self._worker: Optional[_Worker] = None
+        self._scene: Optional[SceneMotion] = None
+        self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: every finished re-initialization attempt, accepted or not (for benchmarks and logs)
         self.reinit_history: List[ReinitOutcome] = []
@@ -133,10 +136,10 @@ class Tracker:
         self.__init__(self.config)
         self._size = size
         self._frame = 0
-        p = preprocess(frame, self.config, with_edges=True)
+        p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
         mask = geometry.polygon_mask(poly, p.gray.shape)
-        features = detect(self._detector, p.edges, mask)
+        features = detect(self._detector, feature_image(p, self.config), mask)
         points = features.points
         if len(points) < self.config.min_trackers:
             points = np.vstack([points, corner_points(p.gray, mask, self.config.max_trackers)])
@@ -194,8 +197,8 @@ class Tracker:
         # failure or re-initialization pending: re-initialize on this very frame (blocking)
         self._phase = REINIT
         self._track = None
-        ensure_edges(p, self.config)
-        features = detect(self._detector, p.edges, None, self.config.max_frame_features)
+        features = detect(self._detector, feature_image(p, self.config), None,
+                          self.config.max_frame_features)
         outcome = reinitialize(p, features, self.buffer.templates(), self._last_area, self.config)
         outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, self._frame
         self._record(outcome)
@@ -221,10 +224,10 @@ class Tracker:
                     self.buffer.offer_reinit(outcome.template)
                     w.clear_log()
                     if frame_at == self._frame or self._step(p):
-                        self._phase = TRACKING
-                        self._prev = p
-                        return self._result(t0, claim=True)
+                        return self._resume(p, t0)
                     self._track = None
+            if self._recover_from_scene(p):
+                return self._resume(p, t0)
             # still re-initializing (or the adopted AC failed at once): newest frame wins
             if not w.reinit_busy():
                 self._submit_reinit(p)
@@ -233,6 +236,7 @@ class Tracker:
 
         for template, live in w.take_templates():
             self.buffer.offer_tracking(template, live)
+        last_good = self._track.polygon.copy() if self._track is not None else None
         if self._step(p):
             self._phase = TRACKING
             self._maybe_offer_template(p, synchronous=False)
@@ -240,9 +244,37 @@ class Tracker:
             return self._result(t0, claim=True)
         self._phase = REINIT
         self._track = None
+        if self.config.scene_recovery and last_good is not None:
+            self._scene = SceneMotion(self._prev.gray, last_good, self.config)
         self._submit_reinit(p)
         self._prev = p
         return self._result(t0, claim=False)
+
+    def _resume(self, p: Processed, t0: float) -> TrackResult:
+        """Back to tracking on this frame after a re-initialization or a scene recovery."""
+        self._worker.cancel_reinit()
+        self._scene = None
+        self._phase = TRACKING
+        self._prev = p
+        return self._result(t0, claim=True)
+
+    def _recover_from_scene(self, p: Processed) -> bool:
+        """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
+        if self._scene is None:
+            return False
+        pred = self._scene.update(p.gray)
+        if pred is None:
+            self._scene = None  # the scene itself is lost: only template matching can help now
+            return False
+        if not pred.accepted:
+            return False
+        pts = corner_points(p.gray, geometry.polygon_mask(pred.polygon, p.gray.shape), self.config.max_trackers)
+        if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
+            return False
+        self._start_track(pts, pred.polygon, pred.score)
+        self._reinit_count += 1
+        self.scene_recoveries += 1
+        return True
 
     # ---------------------------------------------------------------------------- tracking
     def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float) -> None:
@@ -267,21 +299,36 @@ class Tracker:
             back, st2, _ = cv2.calcOpticalFlowPyrLK(p.gray, self._prev.gray, nxt, None, **self._lk)
             fb = np.linalg.norm(back.reshape(-1, 2) - prev_pts.reshape(-1, 2), axis=1)
             alive &= (st2.reshape(-1) == 1) & (fb < cfg.lk_fb_threshold)
-        tr.points, tr.ref_points = nxt.reshape(-1, 2)[alive], tr.ref_points[alive]
+        nxt = nxt.reshape(-1, 2)
+        w, hgt = p.size
+        if cfg.exits_are_not_losses:
+            # a tracker that was near the border and is gone, or has moved outside, left the view
+            margin = cfg.lk_window / 2.0
+            old = tr.points
+            near = (old[:, 0] < margin) | (old[:, 1] < margin) | (old[:, 0] > w - 1 - margin) | (
+                old[:, 1] > hgt - 1 - margin)
+            outside = (nxt[:, 0] < 0) | (nxt[:, 1] < 0) | (nxt[:, 0] > w - 1) | (nxt[:, 1] > hgt - 1)
+            exited = (near & ~alive) | outside
+            alive &= ~outside
+            if exited.any():
+                tr.n_started = max(int(alive.sum()), tr.n_started - int(exited.sum()))
+                if alive.any():  # the pile-up test restarts from the trackers still in view
+                    tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
+        tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
         live = len(tr.points)
         if live < max(cfg.min_trackers, cfg.min_homography_points) or live < cfg.min_live_fraction * tr.n_started:
             return False
         h, inliers = cv2.findHomography(tr.ref_points, tr.points, cv2.RANSAC, cfg.ransac_threshold)
         if h is None or not geometry.is_plausible_quad_warp(h, tr.ref_polygon, cfg.max_area_change):
             return False
-        tr.polygon = geometry.transform_points(h, tr.ref_polygon)
-        area = geometry.polygon_area(tr.polygon)
+        polygon = geometry.transform_points(h, tr.ref_polygon)
+        area = geometry.polygon_area(polygon)
         # trackers piled on one side: their mean has left where the started trackers' mean went
         anchor = geometry.transform_points(h, tr.ref_anchor[None])[0]
-        w, hgt = p.size
         delta = cfg.delta_area_factor * np.sqrt(area) + cfg.delta_frame_factor * np.hypot(w, hgt)
         if np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta:
             return False
+        tr.polygon = polygon
         self._last_area = area
         if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
             self._replenish(p, h)
@@ -322,7 +369,7 @@ class Tracker:
         del self.reinit_history[:-1000]  # bounded: a tracker runs for hours
 
     def _submit_reinit(self, p: Processed) -> None:
-        ensure_edges(p, self.config)
+        feature_image(p, self.config)  # computed here: the worker only reads the frame
         self._worker.submit_reinit(self._frame, p, self.buffer.templates(), self._last_area)
 
     def _maybe_offer_template(self, p: Processed, synchronous: bool) -> None:
@@ -363,9 +410,8 @@ def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
 
 def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
                         config: TrackerConfig) -> Optional[Template]:
-    """A tracking frame's template: features on the enhanced edges inside the AC."""
-    ensure_edges(p, config)
-    features = detect(detector, p.edges, geometry.polygon_mask(polygon, p.gray.shape),
+    """A tracking frame's template: the features inside the AC."""
+    features = detect(detector, feature_image(p, config), geometry.polygon_mask(polygon, p.gray.shape),
                       config.max_template_features)
     if len(features) < config.min_trackers:
         return None
@@ -386,6 +432,7 @@ class _Worker:
         self._template_job = None
         self._reinit_running = False
         self._reinit_done = None
+        self._generation = 0  # results of an older generation are stale
         self._templates_done = []
         self._log: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=_MAX_LOG)
         self._stopped = False
@@ -397,9 +444,19 @@ class _Worker:
         with self._cv:
             self._log.clear()
             self._log.append((frame, p.gray))
-            self._reinit_job = (frame, p, list(templates), area)
+            self._generation += 1
+            self._reinit_job = (frame, p, list(templates), area, self._generation)
             self._reinit_running = True
             self._cv.notify()
+
+    def cancel_reinit(self):
+        """Drops the pending and the running re-initialization (the AC was found otherwise)."""
+        with self._cv:
+            self._generation += 1
+            self._reinit_job = None
+            self._reinit_done = None
+            self._reinit_running = False
+            self._log.clear()
 
     def submit_template(self, frame, p, polygon, live):
         with self._cv:
@@ -462,16 +519,16 @@ class _Worker:
                         with self._cv:
                             self._templates_done.append((t, live))
             except Exception as exc:  # a worker must never die silently: report as a failed reinit
-                if kind == "reinit":
+                if kind == "reinit" and job[-1] == self._generation:
                     with self._cv:
                         self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
                         self._reinit_running = self._reinit_job is not None
 
     def _do_reinit(self, job, detector, lk):
         t0 = time.perf_counter()
-        frame, p, templates, area = job
+        frame, p, templates, area, generation = job
         cfg = self.config
-        features = detect(detector, p.edges, None, cfg.max_frame_features)
+        features = detect(detector, feature_image(p, cfg), None, cfg.max_frame_features)
         outcome = reinitialize(p, features, templates, area, cfg)
         track, frame_at, gray_at = None, frame, p.gray
         if outcome.accepted:
@@ -485,7 +542,7 @@ class _Worker:
             while True:
                 with self._cv:
                     newer = [(i, g) for i, g in self._log if i > frame_at]
-                    if not newer or self._reinit_job is not None:
+                    if not newer or self._reinit_job is not None or generation != self._generation:
                         break
                 i, g = newer[0]
                 nxt, st, _ = cv2.calcOpticalFlowPyrLK(gray_at, g, track.points.reshape(-1, 1, 2), None, **lk)
@@ -504,6 +561,7 @@ class _Worker:
                     track.polygon = geometry.transform_points(h, track.ref_polygon)
         outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, frame
         with self._cv:
-            if self._reinit_job is None:  # a newer request supersedes this result
+            # a newer request, or a cancel, supersedes this result
+            if self._reinit_job is None and generation == self._generation:
                 self._reinit_done = (outcome, track, frame_at, gray_at)
                 self._reinit_running = False

@@ -169,3 +169,23 @@ def test_hue_channel_keeps_red_tissue_together():
     reds = np.array([[[20, 20, 200], [20, 10, 200], [10, 20, 200]]], np.uint8)  # hue ~ 0 and ~ 1
     hue = reinit.hue_channel(reds)
     assert np.ptp(hue) < 0.1
+
+
+def test_realtime_scene_motion_recovers_right_after_an_occluder_leaves():
+    """An instrument-gray box covers the AC for 10 frames while the camera keeps panning: no AC is
+    claimed under it, and the AC is claimed again, in its moved place, within 2 frames after."""
+    from softtrack.synthetic import make_sequence, Motion
+
+    seq = make_sequence(60, Motion(pan=(2.5, 1.2)), occluders=[(20, 30, (480, 180, 820, 540))])
+    tr, results = run(seq, "realtime", pace=0.02)
+    covered = results[21:30]
+    assert all(r.polygon is None for r in covered), [r.phase for r in covered]
+    back = [i for i in range(30, 60) if results[i].polygon is not None]
+    assert back and back[0] <= 32, back[:3]
+    assert min(polygon_jaccard(results[i].polygon, seq.truth[i]) for i in back) >= 0.85
+    assert tr.scene_recoveries + results[-1].reinit_count >= 1
+
+
+def test_thesis_preset_has_no_scene_recovery():
+    cfg = TrackerConfig.preset("thesis")
+    assert not cfg.scene_recovery and not cfg.exits_are_not_losses and cfg.feature_image == "edges"

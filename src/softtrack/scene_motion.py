@@ -1,0 +1,114 @@
+"""Following the whole scene while the active constraint (AC) is lost (realtime preset only).
+
+When tracking fails, the AC is usually not gone: it is under an instrument, out of the field of
+view, or blurred by a fast camera motion, while the tissue around it is still visible. This module
+tracks corners of the whole frame from the last good frame on, so that a homography of the scene
+predicts where the AC is now (also off-screen), and checks the prediction by appearance: the last
+good frame, warped by that homography, must look like the current frame inside the predicted AC
+(normalized cross-correlation on smoothed images, robust to blur and exposure). An instrument over
+the AC fails the check; the AC coming back into view passes it within a frame or two.
+
+Not in the thesis, which could only re-find the AC by matching templates (``reinit``); the thesis
+preset switches it off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from softtrack import geometry
+from softtrack.config import TrackerConfig
+
+
+@dataclass
+class Prediction:
+    polygon: np.ndarray  #: predicted AC in the current (processed) frame
+    score: float  #: normalized cross-correlation of the predicted AC with the last good frame
+    visible: float  #: fraction of the predicted AC's area inside the frame
+    accepted: bool
+
+
+def _smooth(gray: np.ndarray) -> np.ndarray:
+    return cv2.GaussianBlur(gray, (0, 0), 2.0).astype(np.float32)
+
+
+def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """Zero-mean normalized cross-correlation of ``a`` and ``b`` over ``mask`` (-1..1; 0 if flat)."""
+    m = mask > 0
+    if m.sum() < 50:
+        return 0.0
+    x, y = a[m].astype(np.float64), b[m].astype(np.float64)
+    x -= x.mean()
+    y -= y.mean()
+    den = np.sqrt((x * x).sum() * (y * y).sum())
+    return float((x * y).sum() / den) if den > 1e-9 else 0.0
+
+
+class SceneMotion:
+    def __init__(self, gray: np.ndarray, polygon: np.ndarray, config: TrackerConfig):
+        self.config = config
+        self.ref_smooth = _smooth(gray)
+        self.ref_polygon = polygon.copy()
+        self.size = (gray.shape[1], gray.shape[0])
+        pts = self._corners(gray)
+        self.ref_points, self.points = pts.copy(), pts.copy()
+        self.prev = gray
+        self.h = np.eye(3)
+        self.lost = len(pts) < config.scene_min_points
+        self._lk = dict(winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels - 1,
+                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+
+    def _corners(self, gray: np.ndarray) -> np.ndarray:
+        c = cv2.goodFeaturesToTrack(gray, self.config.scene_points, 0.01, 8)
+        return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
+
+    def update(self, gray: np.ndarray) -> Optional[Prediction]:
+        """Moves the scene model to ``gray``; returns the AC prediction, or None when lost."""
+        cfg = self.config
+        if self.lost:
+            return None
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, gray, self.points.reshape(-1, 1, 2), None, **self._lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev, nxt, None, **self._lk)
+        fb = np.linalg.norm(back.reshape(-1, 2) - self.points, axis=1)
+        ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < 1.5)
+        self.points, self.ref_points = nxt.reshape(-1, 2)[ok], self.ref_points[ok]
+        self.prev = gray
+        if len(self.points) < cfg.scene_min_points:
+            self.lost = True
+            return None
+        h, inl = cv2.findHomography(self.ref_points, self.points, cv2.RANSAC, 3.0)
+        if h is None or inl.sum() < cfg.scene_min_points:
+            self.lost = True
+            return None
+        self.h = h
+        if len(self.points) < 0.5 * cfg.scene_points:  # replenish, reference positions via H^-1
+            new = self._corners(gray)
+            if len(new):
+                far = np.min(np.linalg.norm(new[:, None] - self.points[None], axis=2), axis=1) > 6
+                new = new[far]
+                try:
+                    ref = geometry.transform_points(np.linalg.inv(h), new).astype(np.float32)
+                    self.points = np.vstack([self.points, new])
+                    self.ref_points = np.vstack([self.ref_points, ref])
+                except np.linalg.LinAlgError:
+                    pass
+        return self.predict(gray)
+
+    def predict(self, gray: np.ndarray) -> Prediction:
+        cfg = self.config
+        poly = geometry.transform_points(self.h, self.ref_polygon)
+        area = geometry.polygon_area(poly)
+        mask = geometry.polygon_mask(poly, gray.shape)
+        visible = float(np.count_nonzero(mask)) / area if area > 0 else 0.0
+        if visible < cfg.scene_min_visible or not geometry.is_plausible_quad_warp(
+                self.h, self.ref_polygon, cfg.max_area_change):
+            return Prediction(poly, 0.0, visible, False)
+        warped = cv2.warpPerspective(self.ref_smooth, self.h, self.size, flags=cv2.INTER_LINEAR,
+                                     borderValue=-1.0)
+        mask[warped < 0] = 0
+        score = masked_ncc(_smooth(gray), warped, mask)
+        return Prediction(poly, score, visible, score >= cfg.scene_ncc_accept)
