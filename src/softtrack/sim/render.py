@@ -92,6 +92,8 @@ class Renderer:
         # Ray directions in the camera frame, scaled so that the ray parameter is the depth Z.
         self.rays_cam = np.stack([(gx - rig.cx) / rig.focal_px, (gy - rig.cy) / rig.focal_px,
                                   np.ones_like(gx)], -1).astype(np.float32)
+        self.ray_x = np.ascontiguousarray(self.rays_cam[..., 0])
+        self.ray_y = np.ascontiguousarray(self.rays_cam[..., 1])
         rng = np.random.default_rng([seed, 5150])
         small = rng.random((40, 40), dtype=np.float32)
         smoke = cv2.resize(np.tile(small, (2, 2)), (1024, 1024), interpolation=cv2.INTER_LINEAR)
@@ -132,20 +134,22 @@ class Renderer:
 
     # -- geometry -------------------------------------------------------------------------------
     def intersect_surface(self, grid: np.ndarray, pose: CameraPose, hgrid: Optional[np.ndarray] = None):
-        """Depth (gh, gw), world points (gh, gw, 3), surface samples (gh, gw, 5) and world ray
-        directions of each node's ray.
+        """Depth s (gh, gw), world points and world ray directions (each a list of three (gh, gw)
+        planes x, y, z), and surface samples (gh, gw, 5) of each node's ray.
 
-        Newton's method on g(s) = C_z + s d_z - H(C_xy + s d_xy), from the plane at mean height.
+        Newton's method on g(s) = C_z + s d_z - H(C_xy + s d_xy), from the plane at mean height;
+        d is scaled so that s is the depth along the optical axis.
         """
         g = self.grid_frame
         if hgrid is None:  # the height channels alone, contiguous: 40 % less to interpolate
             hgrid = np.ascontiguousarray(grid[..., :3])
-        d = self.rays_cam @ pose.R.T.astype(np.float32)  # world directions, z-component = depth
-        dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+        R = pose.R.astype(np.float32)
+        d = [R[k, 0] * self.ray_x + R[k, 1] * self.ray_y + R[k, 2] for k in range(3)]
+        dx, dy, dz = d
         C = pose.C.astype(np.float32)
         mean_h = float(hgrid[::8, ::8, 0].mean())
         s = (mean_h - C[2]) / dz
-        inv = 1.0 / g.step_mm
+        inv = np.float32(1.0 / g.step_mm)
         mx0, my0 = (C[0] - g.x0) * inv, (C[1] - g.y0) * inv
         dxs, dys = dx * inv, dy * inv
         for _ in range(NEWTON_ITERATIONS):
@@ -156,12 +160,13 @@ class Renderer:
             s = s - residual / slope
         sample = cv2.remap(grid, mx0 + s * dxs, my0 + s * dys, cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
-        points = C + s[..., None] * d
+        points = [C[k] + s * d[k] for k in range(3)]
         return s.astype(np.float32), points, sample, d
 
     @staticmethod
     def intersect_cylinder(origin: np.ndarray, d: np.ndarray, cyl: Cylinder, px_per_mm_at_1mm: float):
-        """Soft coverage (N,), depth (N,) and unit normals (N, 3) of rays origin + s d on ``cyl``.
+        """Rays origin + s d (d: (N, 3)) against ``cyl``: indices of the rays that touch it, and
+        their soft coverage, depth and unit normals.
 
         Coverage ramps from 0 to 1 over one node across the silhouette (anti-aliasing); where the
         ray misses, depth and normal are those of its closest approach to the axis.
@@ -170,20 +175,23 @@ class Renderer:
         length = float(np.linalg.norm(axis))
         axis = (axis / length).astype(np.float32)
         m = (origin - cyl.a).astype(np.float32)
-        d_ax = d @ axis
         m_ax = float(m @ axis)
-        d_perp = d - d_ax[:, None] * axis
         m_perp = m - m_ax * axis
-        qa = np.einsum("ij,ij->i", d_perp, d_perp)
-        half_b = d_perp @ m_perp
         mm = float(m_perp @ m_perp)
+        d_ax = d @ axis
+        half_b = d @ m_perp  # = d_perp . m_perp, as m_perp is orthogonal to the axis
+        qa = np.einsum("ij,ij->i", d, d) - d_ax * d_ax
         closest_s = -half_b / qa
         dist2 = np.maximum(mm - half_b * half_b / qa, 0.0)
+        # Only rays passing within half a node of the surface can have any coverage.
+        reach = cyl.radius + 0.5 * np.maximum(closest_s, 1.0) / px_per_mm_at_1mm
+        idx = np.flatnonzero((dist2 < reach * reach) & (closest_s > 1.0))
+        d, d_ax, half_b, qa = d[idx], d_ax[idx], half_b[idx], qa[idx]
         disc = half_b * half_b - qa * (mm - cyl.radius ** 2)
         hit = disc > 0
-        s = np.where(hit, (-half_b - np.sqrt(np.where(hit, disc, 0.0))) / qa, closest_s)
+        s = np.where(hit, (-half_b - np.sqrt(np.where(hit, disc, 0.0))) / qa, closest_s[idx])
         t = m_ax + s * d_ax
-        dist = np.sqrt(dist2)
+        dist = np.sqrt(dist2[idx])
         nodes_per_mm = px_per_mm_at_1mm / np.maximum(s, 1.0)
         coverage = np.clip(0.5 + (cyl.radius - dist) * nodes_per_mm, 0.0, 1.0)
         # The flat ends fade over one node too (the axial distance is foreshortened, but it is
@@ -192,12 +200,12 @@ class Renderer:
         coverage *= s > 1.0
         radial = m + s[:, None] * d - t[:, None] * axis
         normal = radial / np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-6)
-        return coverage.astype(np.float32), s.astype(np.float32), normal
+        return idx, coverage.astype(np.float32), s.astype(np.float32), normal
 
     def instrument_layer(self, pose: CameraPose, d: np.ndarray, cylinders: List[Cylinder],
                          light: np.ndarray, exposure: float):
         """Coverage (gh, gw), depth (gh, gw) (inf = none) and shaded colour (gh, gw, 3)."""
-        gh, gw = d.shape[:2]
+        gh, gw = d[0].shape
         cover = np.zeros((gh, gw), np.float32)
         depth = np.full((gh, gw), np.inf, np.float32)
         colour = np.zeros((gh, gw, 3), np.float32)
@@ -207,19 +215,20 @@ class Renderer:
             if box is None:
                 continue
             j0, j1, i0, i1 = box
-            rays = d[j0:j1, i0:i1].reshape(-1, 3)
-            c, s, n = self.intersect_cylinder(pose.C, rays, cyl, px_scale)
+            rays = np.stack([plane[j0:j1, i0:i1].ravel() for plane in d], -1)
+            near, c, s, n = self.intersect_cylinder(pose.C, rays, cyl, px_scale)
             sub_d = depth[j0:j1, i0:i1].reshape(-1)
             sub_c = cover[j0:j1, i0:i1].reshape(-1)
-            idx = np.flatnonzero((c > 0) & ((s < sub_d) | (sub_c < c)))
-            if idx.size == 0:
+            keep = np.flatnonzero((c > 0) & ((s < sub_d[near]) | (sub_c[near] < c)))
+            if keep.size == 0:
                 continue
-            p = pose.C + s[idx, None] * rays[idx]
-            shade = _shade(p, n[idx], pose.C, light, np.asarray(cyl.albedo, np.float32),
+            idx, c, s, n = near[keep], c[keep], s[keep], n[keep]
+            p = pose.C + s[:, None] * rays[idx]
+            shade = _shade(p, n, pose.C, light, np.asarray(cyl.albedo, np.float32),
                            cyl.specular, cyl.shininess, ambient=0.12)
-            front = s[idx] <= sub_d[idx]
-            sub_c[idx] = np.where(front, np.maximum(c[idx], sub_c[idx]), np.maximum(sub_c[idx], c[idx]))
-            sub_d[idx] = np.minimum(s[idx], sub_d[idx])
+            front = s <= sub_d[idx]
+            sub_c[idx] = np.maximum(c, sub_c[idx])
+            sub_d[idx] = np.minimum(s, sub_d[idx])
             sub_col = colour[j0:j1, i0:i1].reshape(-1, 3)
             sub_col[idx[front]] = shade[front] * exposure
             cover[j0:j1, i0:i1] = sub_c.reshape(j1 - j0, i1 - i0)
@@ -259,16 +268,17 @@ class Renderer:
         tex = self.texture if texture is None else texture
         s, points, sample, d = self.intersect_surface(grid, pose, hgrid)
         # Texture coordinates of the tissue seen at each node.
-        u = points[..., 0] - sample[..., WX]
-        v = points[..., 1] - sample[..., WY]
+        u = points[0] - sample[..., WX]
+        v = points[1] - sample[..., WY]
         tf = self.tex_frame
         # Tissue shading, with the micro-relief perturbing the normals.
         bump = cv2.remap(self.bump, (u - tf.u0) / BUMP_MM, (v - tf.v0) / BUMP_MM, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REFLECT_101)
-        normal = np.stack([BUMP_SLOPE * bump[..., 0] - sample[..., HX],
-                           BUMP_SLOPE * bump[..., 1] - sample[..., HY], np.ones_like(s)], -1)
-        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-        diffuse, spec = _light_terms(points, normal, pose.C, light, shininess=140.0)
+        nx = BUMP_SLOPE * bump[..., 0] - sample[..., HX]
+        ny = BUMP_SLOPE * bump[..., 1] - sample[..., HY]
+        inv_n = 1.0 / np.sqrt(nx * nx + ny * ny + 1.0)
+        normal = [nx * inv_n, ny * inv_n, inv_n]
+        diffuse, spec = _light_terms(points, normal, pose.C, light, shininess=128)
         exposure = effects.exposure
         mult = np.repeat((exposure * (0.08 + 1.05 * diffuse))[..., None], 3, axis=-1)
         add = np.repeat((exposure * 255.0 * (0.5 * spec))[..., None], 3, axis=-1)
@@ -341,27 +351,43 @@ class Renderer:
                        ).astype(np.float32)
 
 
-def _light_terms(points, normal, eye, light, shininess):
-    """Diffuse (with inverse-square fall-off) and specular terms of a point light."""
-    to_light = light.astype(np.float32) - points
-    dist2 = np.einsum("...i,...i->...", to_light, to_light)
-    dist = np.sqrt(dist2)
-    to_light /= dist[..., None]
-    to_eye = eye.astype(np.float32) - points
-    to_eye /= np.linalg.norm(to_eye, axis=-1, keepdims=True)
-    half = to_light + to_eye
-    half /= np.linalg.norm(half, axis=-1, keepdims=True)
+def _light_terms(points, normal, eye, light, shininess: int):
+    """Diffuse (with inverse-square fall-off) and specular terms of a point light.
+
+    ``points`` and ``normal`` are lists of three planes (x, y, z) of any one shape.
+    """
+    lx, ly, lz = (np.float32(light[k]) - points[k] for k in range(3))
+    dist2 = lx * lx + ly * ly + lz * lz
+    inv = 1.0 / np.sqrt(dist2)
+    lx, ly, lz = lx * inv, ly * inv, lz * inv
+    ex, ey, ez = (np.float32(eye[k]) - points[k] for k in range(3))
+    inv = 1.0 / np.sqrt(ex * ex + ey * ey + ez * ez)
+    hx, hy, hz = lx + ex * inv, ly + ey * inv, lz + ez * inv
+    nx, ny, nz = normal
+    n_l = np.maximum(nx * lx + ny * ly + nz * lz, 0.0)
+    n_h = np.maximum((nx * hx + ny * hy + nz * hz) / np.sqrt(hx * hx + hy * hy + hz * hz), 0.0)
     # Inverse-square fall-off, capped close to the tip (the light guide is not a point source).
-    falloff = (NOMINAL_DISTANCE_MM ** 2) / np.maximum(dist2, NEAREST_LIGHT_MM ** 2)
-    n_l = np.clip(np.einsum("...i,...i->...", normal, to_light), 0.0, None)
-    n_h = np.clip(np.einsum("...i,...i->...", normal, half), 0.0, None)
-    spec = n_h ** shininess * falloff * (n_l > 0)
+    falloff = np.float32(NOMINAL_DISTANCE_MM ** 2) / np.maximum(dist2, np.float32(NEAREST_LIGHT_MM ** 2))
+    spec = _power(n_h, shininess) * falloff * (n_l > 0)
     return (n_l * falloff).astype(np.float32), spec.astype(np.float32)
 
 
+def _power(x: np.ndarray, exponent: int) -> np.ndarray:
+    """x ** exponent for a whole exponent, by repeated squaring (much faster than np.power)."""
+    result = None
+    base = x
+    while exponent:
+        if exponent & 1:
+            result = base if result is None else result * base
+        exponent >>= 1
+        if exponent:
+            base = base * base
+    return np.ones_like(x) if result is None else result
+
+
 def _shade(points, normal, eye, light, albedo, specular, shininess, ambient):
-    """BGR colour (N, 3) of lit points of a uniform material."""
-    diffuse, spec = _light_terms(points, normal, eye, light, shininess)
+    """BGR colour (N, 3) of lit points (N, 3) with unit normals (N, 3) of a uniform material."""
+    diffuse, spec = _light_terms(list(points.T), list(normal.T), eye, light, int(shininess))
     return (albedo * (ambient + (1 - ambient) * diffuse)[:, None]
             + 255.0 * specular * spec[:, None]).astype(np.float32)
 

@@ -22,8 +22,8 @@ MAX_BLUR_PX = 14.0  # longer blurs are capped (and the filter stays in OpenCV's 
 AC_VERTICES = 20
 AC_DIAMETER_FRACTION = 0.17  # of the image width, at frame 0
 SMOKE_OCCLUDES = 0.7  # smoke opacity above which the tissue counts as hidden
-SHAFT = dict(albedo=(38, 38, 42), specular=0.35, shininess=18.0)
-METAL = dict(albedo=(118, 120, 125), specular=0.7, shininess=40.0)
+SHAFT = dict(albedo=(38, 38, 42), specular=0.35, shininess=16)
+METAL = dict(albedo=(118, 120, 125), specular=0.7, shininess=32)
 
 
 @functools.lru_cache(maxsize=2)
@@ -104,7 +104,7 @@ class Scene:
         rig = self.rig
         st = self.state(0)
         s, points, sample, _ = self.renderer.intersect_surface(st.grid, st.pose)
-        uv_nodes = np.stack([points[..., 0] - sample[..., 3], points[..., 1] - sample[..., 4]], -1)
+        uv_nodes = np.stack([points[0] - sample[..., 3], points[1] - sample[..., 4]], -1)
         centre = np.array([rig.cx + self.rng.uniform(-0.06, 0.06) * rig.width,
                            rig.cy + self.rng.uniform(-0.06, 0.06) * rig.height])
         radius = 0.5 * AC_DIAMETER_FRACTION * rig.width
