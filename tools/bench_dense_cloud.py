@@ -85,6 +85,8 @@ def pipelines():
         runs.append(("softtrack equal settings: " + label,
                      [("softtrack/DenseCloudNodelet", "/st_%s/dense_cloud" % algorithm, softtrack_raw,
                        softtrack_params(algorithm, settings, 1))]))
+        # stereo_image_proc (image_geometry's StereoCameraModel) aborts unless both cameras share one
+        # frame id; the dVRK-style bag gives each its own, so its runs get the left id on the right.
         sip = stereo_image_proc_params(algorithm, settings)
         runs.append(("stereo_image_proc equal settings: " + label,
                      [("stereo_image_proc/disparity", "/sip_%s/disparity_node" % algorithm, sip_remaps, sip),
@@ -150,6 +152,14 @@ def load_bag(path):
     return frames
 
 
+def set_right_frame_ids(frames, frame_id):
+    """Give the right image and camera_info of every frame `frame_id`; returns the previous ids."""
+    previous = [(frame[1].header.frame_id, frame[3].header.frame_id) for frame, _ in frames]
+    for frame, _ in frames:
+        frame[1].header.frame_id = frame[3].header.frame_id = frame_id
+    return previous
+
+
 def run_pipeline(label, nodelets, frames, rate_hz, speed):
     import rospy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -209,7 +219,8 @@ def run_pipeline(label, nodelets, frames, rate_hz, speed):
                 player_start = time.process_time()
             due = start + i * period
             time.sleep(max(0.0, due - time.time()))
-            now = rospy.Time.from_sec(time.time())
+            # Stamped at the due time, as a camera stamps at capture: a late publish counts as latency.
+            now = rospy.Time.from_sec(due)
             for msg, offset in zip(frame, offsets):  # fresh stamps, the bag's left/right difference
                 msg.header.stamp = now + rospy.Duration.from_sec(offset)
             stamps.append(now.to_nsec())
@@ -274,7 +285,14 @@ def main(argv=None):
         for label, nodelets in pipelines():
             if args.only and args.only not in label:
                 continue
-            r = run_pipeline(label, nodelets, frames, rate_hz, args.speed)
+            needs_one_frame = any(t.startswith("stereo_image_proc/") for t, _, _, _ in nodelets)
+            previous = set_right_frame_ids(frames, frames[0][0][0].header.frame_id) if needs_one_frame else None
+            try:
+                r = run_pipeline(label, nodelets, frames, rate_hz, args.speed)
+            finally:
+                if previous is not None:
+                    for (frame, _), (image_id, info_id) in zip(frames, previous):
+                        frame[1].header.frame_id, frame[3].header.frame_id = image_id, info_id
             results.append(r)
             if "hz" in r:
                 print("%-80s %6.1f Hz  latency median %6.1f ms  p99 %6.1f ms  clouds %d/%d  CPU %3.0f %% "
@@ -282,11 +300,11 @@ def main(argv=None):
                                                      r["clouds"], r["pairs"], r["cpu_percent"],
                                                      r["player_cpu_percent"], r["load_average"]),
                       flush=True)
+            else:
+                print("%-80s no clouds (%d/%d)" % (label, r["clouds"], r["pairs"]), flush=True)
             if r["diagnostics"]:
                 print("    nodelet diagnostics: %s" % ", ".join(
                     "%s %s" % kv for kv in sorted(r["diagnostics"].items())), flush=True)
-            else:
-                print("%-80s no clouds (%d/%d)" % (label, r["clouds"], r["pairs"]), flush=True)
         rospy.signal_shutdown("done")
     finally:
         stop(master)

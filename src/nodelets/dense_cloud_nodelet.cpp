@@ -385,6 +385,20 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     drop("invalid camera_info", geometry_problem);
     return;
   }
+  if (!rectified_input_)
+  {
+    for (const sensor_msgs::CameraInfo* info : { left_info.get(), right_info.get() })
+    {
+      const bool distorted =
+          std::any_of(info->D.begin(), info->D.end(), [](double k) { return k != 0.0; });
+      if (distorted && info->distortion_model != "plumb_bob" && info->distortion_model != "rational_polynomial")
+      {
+        drop("invalid camera_info", "distortion model '" + info->distortion_model +
+                                        "' is not supported (plumb_bob, rational_polynomial)");
+        return;
+      }
+    }
+  }
   if (!rectified_input_ && (model.left().fx() <= 0.0 || model.left().intrinsicMatrix()(1, 1) <= 0.0 ||
                             model.right().intrinsicMatrix()(0, 0) <= 0.0))
   {
