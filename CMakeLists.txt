@@ -95,4 +95,18 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tracker_node.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
+  # Replay of a simulator bag through dvrk.launch. The bag is made by the build, once.
+  set(SOFTTRACK_TEST_SCENE ${CMAKE_CURRENT_BINARY_DIR}/test_scene_exp2)
+  add_custom_command(OUTPUT ${SOFTTRACK_TEST_SCENE}/scene.bag
+    COMMAND ${PYTHON_EXECUTABLE} -m softtrack simulate exp2 --frames 120 --seed 3 --bag
+            --out ${SOFTTRACK_TEST_SCENE}
+    WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+    COMMENT "softtrack simulate: the replay test's bag")
+  add_custom_target(softtrack_test_bag DEPENDS ${SOFTTRACK_TEST_SCENE}/scene.bag)
+  add_dependencies(tests softtrack_test_bag)
+  catkin_install_python(PROGRAMS test/rostest/dvrk_replay_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/dvrk_replay.test
+              ARGS bag:=${SOFTTRACK_TEST_SCENE}/scene.bag polygon:=${SOFTTRACK_TEST_SCENE}/polygon.json
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()

@@ -69,3 +69,12 @@ clean:
 bench-cloud:
 	test -f $(ROOT)/build/bench/stereo_1280x720.bag || $(PY) tools/make_stereo_bag.py
 	set +u && $(ROSENV) && $(PY) tools/bench_dense_cloud.py $(BENCH_CLOUD_ARGS)
+
+# The main job: a simulator bag (exp5, made once) through dvrk.launch with rviz (on Xvfb when
+# there is no display); leaves the scored constraint topic, an overlay video and a screenshot in demo/.
+demo: workspace
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay demo --out $(ROOT)/demo
+
+# End-to-end latency (image arrival -> ActiveConstraint) for the exp5 bag played at 25 Hz.
+bench-pipeline: workspace
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay bench --scene $(ROOT)/demo/exp5

@@ -1,0 +1,254 @@
+"""Replays a simulator bag through ``dvrk.launch`` and records what a user sees: `make demo` and the
+end-to-end latency benchmark.
+
+    python -m softtrack.ros.replay demo  [--scene DIR] [--out demo] [--rate R]
+    python -m softtrack.ros.replay bench [--scene DIR] [--rate 1.0]
+
+Run inside the catkin workspace's environment (`source build/catkin_ws/devel/setup.bash`); the
+Makefile targets do that.  It starts its own ROS master (roslaunch on a private port) and, when no
+display is set, its own Xvfb; it stops exactly the processes it started.
+
+Outputs of ``demo`` in OUT: ``constraint.bag`` (the recorded /softtrack/constraint topic),
+``constraint.jsonl`` (the same in `softtrack track`'s format, polygons in full-resolution pixels,
+one line per bag frame: frames without an ActiveConstraint are written as phase "dropped"),
+``report/`` (`softtrack evaluate` against the bag's ground truth), ``overlay.mp4`` (the surgeon's
+overlay as published) and ``rviz.png`` (a screenshot of rviz).  ``bench`` prints the latency from
+a raw left image's arrival to its ActiveConstraint (wall clock, median and p99) and the rate of
+constraint messages against input frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def log(msg: str) -> None:
+    print(f"[softtrack replay] {msg}", file=sys.stderr, flush=True)
+
+
+def ensure_scene(scene: Path, scenario: str, frames) -> None:
+    if (scene / "scene.bag").exists() and (scene / "gt.jsonl").exists():
+        return
+    log(f"simulating {scenario} into {scene} (once)")
+    cmd = [sys.executable, "-m", "softtrack", "simulate", scenario, "--out", str(scene), "--bag"]
+    if frames:
+        cmd += ["--frames", str(frames)]
+    subprocess.run(cmd, check=True)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Processes:
+    """The processes this run started, each stopped by its own PID (process group) at the end."""
+
+    def __init__(self):
+        self.procs = []
+
+    def start(self, cmd, **kw):
+        p = subprocess.Popen(cmd, start_new_session=True, **kw)
+        self.procs.append(p)
+        return p
+
+    def stop_all(self):
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    continue
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(5)
+
+
+def screenshot_is_not_blank(path: Path) -> bool:
+    import cv2
+
+    img = cv2.imread(str(path))
+    return img is not None and float(img.std()) > 5.0
+
+
+def run(args) -> int:
+    scene = Path(args.scene).resolve()
+    ensure_scene(scene, args.scenario, args.frames)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    meta = json.loads((scene / "scene.json").read_text())
+    camera_frame = meta["image_frame_ids"][0].lstrip("/")
+    gt = [json.loads(l) for l in (scene / "gt.jsonl").read_text().splitlines() if l.strip()]
+
+    env = dict(os.environ)
+    env["ROS_MASTER_URI"] = f"http://localhost:{free_port()}"
+    os.environ["ROS_MASTER_URI"] = env["ROS_MASTER_URI"]
+    procs = Processes()
+    want_rviz = args.command == "demo"
+    try:
+        if want_rviz and not env.get("DISPLAY"):
+            display = ":%d" % (90 + os.getpid() % 9)
+            procs.start(["Xvfb", display, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            env["DISPLAY"] = display
+            time.sleep(1.5)
+        launch = ["roslaunch", "softtrack", "dvrk.launch", f"bag:={scene / 'scene.bag'}",
+                  f"initial_polygon:={scene / 'polygon.json'}", "rectified:=true",
+                  f"rviz:={'true' if want_rviz else 'false'}", f"camera_frame:={camera_frame}",
+                  f"bag_rate:={args.rate}", "bag_args:=--delay 8", "respawn:=false",
+                  "rviz_args:=--opengl 210"]
+        log(f"roslaunch on {env['ROS_MASTER_URI']}" + (f", DISPLAY={env.get('DISPLAY')}" if want_rviz else ""))
+        procs.start(launch, env=env, stdout=open(out / "roslaunch.log", "w"), stderr=subprocess.STDOUT)
+        if want_rviz:
+            procs.start(["rosbag", "record", "-O", str(out / "constraint.bag"), "/softtrack/constraint"],
+                        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        figures = record(out, gt, env, want_rviz, args)
+    finally:
+        procs.stop_all()
+    if want_rviz:
+        return score(out, scene, figures)
+    print_latency(figures)
+    return 0
+
+
+def record(out: Path, gt, env, want_rviz: bool, args):
+    """Listens until the bag is over; returns per-stamp arrival times and constraints."""
+    import rospy
+    from cv_bridge import CvBridge
+    from sensor_msgs.msg import Image
+
+    from softtrack.msg import ActiveConstraint
+
+    rospy.init_node("softtrack_replay", anonymous=True, disable_signals=True)
+    lock = threading.Lock()
+    arrivals, answers, overlay = {}, {}, []
+    bridge = CvBridge()
+    writer = {"w": None}
+
+    def on_image(m):
+        with lock:
+            arrivals[m.header.stamp.to_nsec()] = time.perf_counter()
+
+    def on_constraint(m):
+        now = time.perf_counter()
+        with lock:
+            answers[m.header.stamp.to_nsec()] = (now, m)
+
+    def on_overlay(m):
+        import cv2
+
+        img = bridge.imgmsg_to_cv2(m, "bgr8")
+        if writer["w"] is None:
+            writer["w"] = cv2.VideoWriter(str(out / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
+                                          25.0, (img.shape[1], img.shape[0]))
+        writer["w"].write(img)
+
+    rospy.Subscriber("/jhu_daVinci/left/image_raw", Image, on_image, queue_size=50, buff_size=2 ** 26,
+                     tcp_nodelay=True)
+    rospy.Subscriber("/softtrack/constraint", ActiveConstraint, on_constraint, queue_size=200,
+                     tcp_nodelay=True)
+    if want_rviz:
+        rospy.Subscriber("/softtrack/overlay", Image, on_overlay, queue_size=5, buff_size=2 ** 24)
+    start = time.time()
+    shot_taken = False
+    last, still = -1, 0
+    while time.time() - start < args.timeout:
+        time.sleep(1.0)
+        with lock:
+            n = len(answers)
+        if want_rviz and not shot_taken and n > 0.4 * len(gt):
+            shot = out / "rviz.png"
+            subprocess.run(["import", "-window", "root", str(shot)], env=env, check=False)
+            shot_taken = screenshot_is_not_blank(shot)
+            log(f"rviz screenshot {'taken' if shot_taken else 'blank, retrying'}: {shot}")
+        still = still + 1 if n == last and n > 0 else 0
+        last = n
+        if still >= 10:
+            break
+    if writer["w"] is not None:
+        writer["w"].release()
+    rospy.signal_shutdown("replay over")
+    with lock:
+        return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
+                "screenshot": shot_taken}
+
+
+def score(out: Path, scene: Path, figures) -> int:
+    """constraint.jsonl in the tracker's format (full-resolution pixels), then `softtrack evaluate`."""
+    meta = json.loads((scene / "scene.json").read_text())
+    import rosbag
+
+    with rosbag.Bag(str(scene / "scene.bag")) as bag:  # the frames' stamps, in order
+        stamps = [m.header.stamp.to_nsec() for _, m, _ in bag.read_messages(["/softtrack_gt/polygon"])]
+    answers = figures["answers"]
+    with open(out / "constraint.jsonl", "w") as f:
+        for i, s in enumerate(stamps):
+            got = answers.get(s)
+            if got is None:
+                line = {"frame": i, "phase": "dropped", "polygon": None, "reliability": None,
+                        "tracker_reliability": None, "trackers": 0, "ms": 0.0}
+            else:
+                m = got[1]
+                k = meta["width"] / float(m.image_width or meta["width"])
+                line = {"frame": i, "phase": m.phase,
+                        "polygon": [[p.x * k, p.y * k] for p in m.polygon] if m.valid else None,
+                        "reliability": m.reliability if m.valid else None,
+                        "tracker_reliability": m.tracker_reliability if m.valid else None,
+                        "trackers": m.live_trackers, "ms": m.processing_ms}
+            f.write(json.dumps(line) + "\n")
+    subprocess.run([sys.executable, "-m", "softtrack", "evaluate", str(out / "constraint.jsonl"),
+                    "--gt", str(scene / "gt.jsonl"), "--report", str(out / "report")], check=False)
+    print_latency(figures)
+    log(f"demo outputs in {out}: constraint.bag, constraint.jsonl, report/, overlay.mp4, rviz.png"
+        f" (screenshot {'ok' if figures['screenshot'] else 'BLANK'})")
+    return 0 if figures["screenshot"] else 1
+
+
+def print_latency(figures) -> None:
+    lat = [(t_ans - figures["arrivals"][s]) * 1000.0 for s, (t_ans, _) in figures["answers"].items()
+           if s in figures["arrivals"]]
+    n_in, n_out = len(figures["arrivals"]), len(figures["answers"])
+    if not lat:
+        print("no ActiveConstraint matched an input image")
+        return
+    lat = np.array(lat)
+    print(f"end-to-end latency, raw left image -> ActiveConstraint (wall clock): "
+          f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
+          f"over {len(lat)} frames")
+    print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("command", choices=("demo", "bench"))
+    ap.add_argument("--scene", default=str(REPO / "demo" / "exp5"))
+    ap.add_argument("--scenario", default="exp5")
+    ap.add_argument("--frames", type=int, default=None, help="frames to simulate (default: the scenario's)")
+    ap.add_argument("--out", default=str(REPO / "demo"))
+    ap.add_argument("--rate", type=float, default=None, help="bag rate (demo: 0.5, bench: 1.0)")
+    ap.add_argument("--timeout", type=float, default=900.0)
+    args = ap.parse_args(argv)
+    if args.rate is None:
+        args.rate = 0.5 if args.command == "demo" else 1.0
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
