@@ -72,23 +72,20 @@ def test_gt_polygon_frame0_is_the_drawn_polygon_and_ac_size():
 def test_depth_agrees_with_renderer_correspondence():
     """Left pixel (x, y) at depth Z sees the same tissue as right pixel (x - f B / Z, y)."""
     scene = Scene("exp4", seed=2, frames=40, threads=1, **MEDIUM)
-    rig = scene.rig
+    rig, renderer = scene.rig, scene.renderer
     rng = np.random.default_rng(0)
     for i in (0, 12, 25):
         r = scene.render(i)
         left, right = r.views
-        px = np.column_stack([rng.uniform(60, 580, 300), rng.uniform(40, 320, 300)])
-        z = r.depth_mm[np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)]
-        tissue = ~left.instrument[tuple(np.round(scene.renderer.node_index(px)[:, ::-1]).astype(int).T)]
-        px, z = px[tissue], z[tissue]
-        # depth at the exact (rounded) pixel
-        px = np.round(px)
+        px = np.round(np.column_stack([rng.uniform(60, 580, 300), rng.uniform(40, 320, 300)]))
+        node = np.round(renderer.node_index(px)).astype(int)
+        px = px[~left.instrument[node[:, 1], node[:, 0]]]  # tissue pixels only
         z = r.depth_mm[px[:, 1].astype(int), px[:, 0].astype(int)]
-        uv_left = scene.renderer.sample_nodes(left.uv, px)
         disparity = rig.focal_px * rig.baseline_mm / z
-        uv_right = scene.renderer.sample_nodes(right.uv, px - np.column_stack([disparity, 0 * disparity]))
-        mm_per_px = z / rig.focal_px
-        err_px = np.linalg.norm(uv_left - uv_right, axis=1) / mm_per_px
+        uv_left = renderer.sample_nodes(left.uv, px)
+        uv_right = renderer.sample_nodes(right.uv, px - np.column_stack([disparity, 0 * disparity]))
+        err_px = np.linalg.norm(uv_left - uv_right, axis=1) / (z / rig.focal_px)
+        assert len(err_px) > 200
         assert np.percentile(err_px, 95) < 0.05 and err_px.max() < 0.2, err_px.max()
 
 
