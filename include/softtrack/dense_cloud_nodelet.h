@@ -121,7 +121,8 @@ private:
   static constexpr double kErrorThrottleSeconds = 5.0;
   std::mutex log_throttle_mutex_;
   std::map<std::string, ros::WallTime> last_logged_;
-  double processing_ms_sum_ = 0.0;
+  double processing_ms_sum_ = 0.0;  // whole pair, checks to publish
+  double matching_ms_sum_ = 0.0;    // the stereo matcher alone
   double last_valid_fraction_ = 0.0;
 };
 

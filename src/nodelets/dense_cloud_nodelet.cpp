@@ -449,6 +449,7 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const cv::Matx34d right_projection = downsampleProjection(model.right().projectionMatrix(), factor);
   const StereoGeometry geometry = geometryFromProjections(left_projection, right_projection);
 
+  double match_ms = 0.0;
   try
   {
     // ---- rectified left (colour, published) and right (grey) at the working resolution --------
@@ -484,7 +485,9 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     if (want_points || want_disparity)
     {
       cv::Mat disparity16;
+      const auto match_start = std::chrono::steady_clock::now();
       matcher_->compute(toGray(left_rect, left_order), right_rect, disparity16);
+      match_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - match_start).count();
       const int16_t invalid_below = matcher_->invalidThreshold();
 
       if (want_points)
@@ -554,6 +557,7 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   std::lock_guard<std::mutex> lock(stats_mutex_);
   ++processed_pairs_;
   processing_ms_sum_ += ms;
+  matching_ms_sum_ += match_ms;
 }
 
 void DenseCloudNodelet::checkSynchronization(const ros::WallTimerEvent&)
@@ -597,6 +601,7 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   for (const auto& entry : drops_by_reason_)
     status.add("dropped: " + entry.first, entry.second);
   status.add("mean processing ms", processed_pairs_ ? processing_ms_sum_ / processed_pairs_ : 0.0);
+  status.add("mean matching ms", processed_pairs_ ? matching_ms_sum_ / processed_pairs_ : 0.0);
   status.add("valid point fraction (last cloud)", last_valid_fraction_);
   status.add("received left images", static_cast<uint64_t>(left_images_));
   status.add("received right images", static_cast<uint64_t>(right_images_));
