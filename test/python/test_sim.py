@@ -222,6 +222,12 @@ def test_cli_output_files(tmp_path):
     pts = [json.loads(line) for line in (out / "ac_points.jsonl").read_text().splitlines()]
     assert len(pts) == 4 and len(pts[0]["boundary"]) == len(gt[0]["polygon"])
     assert 0.04 < np.mean(np.array(pts[0]["boundary"])[:, 2]) < 0.15  # metres
+    # The files hold what the renderer computed, in the documented units.
+    r0 = Scene("exp2", seed=0, frames=4, threads=1, **SMALL).render(0)
+    assert np.abs(depth * 0.01 - r0.depth_mm).max() <= 0.0051
+    np.testing.assert_allclose(np.array(pts[0]["boundary"]) * 1000.0, r0.ac_boundary_cam_mm, atol=1e-3)
+    np.testing.assert_allclose(poly["polygon"], r0.polygon, atol=1e-3)
+    np.testing.assert_array_equal(cv2.imread(str(out / "left" / "000000.png")), r0.left)
     right = (out / "right.yaml").read_text()
     assert "distortion_model: plumb_bob" in right
     assert "data: [250.0, 0.0, 159.5, -1.125," in right  # P[0][3] = -fx * B (metres)
