@@ -83,6 +83,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
     def setUp(self):
         self.clouds = []  # (receipt order) PointCloud2
         self.rect_images = []
+        self.disparities, self.rect_infos = [], []
         self.diagnostics = None
         self.pub = {
             "left": rospy.Publisher(NS + "left/image_raw", Image, queue_size=5),
@@ -90,21 +91,30 @@ class DenseCloudPlaneTest(unittest.TestCase):
             "left_info": rospy.Publisher(NS + "left/camera_info", CameraInfo, queue_size=5),
             "right_info": rospy.Publisher(NS + "right/camera_info", CameraInfo, queue_size=5),
         }
-        rospy.Subscriber(NS + "points2", PointCloud2, self.clouds.append, queue_size=50)
-        rospy.Subscriber(NS + "left/image_rect_color", Image, self.rect_images.append, queue_size=50)
-        self.disparities, self.rect_infos = [], []
-        rospy.Subscriber(NS + "disparity", DisparityImage, self.disparities.append, queue_size=50)
-        rospy.Subscriber(NS + "left/camera_info_rect", CameraInfo, self.rect_infos.append, queue_size=50)
+        rospy.Subscriber("/diagnostics", DiagnosticArray, self.on_diagnostics, queue_size=50)
         # dense_cloud_exact.test: ExactTime (~approximate_sync false) on ~rectified input.
         self.exact = rospy.get_param("~exact_sync", False)
-        rospy.Subscriber("/diagnostics", DiagnosticArray, self.on_diagnostics, queue_size=50)
         self.left, self.right = textured_plane_pair()
-        # The nodelet subscribes lazily, once our subscription to its outputs is seen.
-        deadline = time.time() + 20.0
-        while time.time() < deadline and not all(p.get_num_connections() for p in self.pub.values()):
+
+        # Lazy: the nodelet is up (its diagnostics arrive) but nobody listens, so it must not subscribe.
+        self.wait_for(lambda: self.diagnostics is not None, 20.0, "no dense cloud status on /diagnostics")
+        time.sleep(1.0)
+        self.assertFalse(any(p.get_num_connections() for p in self.pub.values()),
+                         "the nodelet subscribed to its inputs with nobody listening")
+        self.outputs = [
+            rospy.Subscriber(NS + "points2", PointCloud2, self.clouds.append, queue_size=50),
+            rospy.Subscriber(NS + "left/image_rect_color", Image, self.rect_images.append, queue_size=50),
+            rospy.Subscriber(NS + "disparity", DisparityImage, self.disparities.append, queue_size=50),
+            rospy.Subscriber(NS + "left/camera_info_rect", CameraInfo, self.rect_infos.append, queue_size=50),
+        ]
+        self.wait_for(lambda: all(p.get_num_connections() for p in self.pub.values()), 20.0,
+                      "the nodelet never subscribed to its four inputs")
+
+    def wait_for(self, condition, seconds, message):
+        deadline = time.time() + seconds
+        while time.time() < deadline and not condition():
             time.sleep(0.1)
-        self.assertTrue(all(p.get_num_connections() for p in self.pub.values()),
-                        "the nodelet never subscribed to its four inputs")
+        self.assertTrue(condition(), message)
 
     def on_diagnostics(self, msg):
         for status in msg.status:
@@ -221,6 +231,12 @@ class DenseCloudPlaneTest(unittest.TestCase):
             self.assertGreaterEqual(int(d.get(key, 0)), 1, "%s not counted: %s" % (key, d))
         if not self.exact:  # zero focal length, zero baseline, unequal focal lengths
             self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 3)
+
+        # Lazy again: once the last output subscriber leaves, the nodelet unsubscribes its inputs.
+        for subscriber in self.outputs:
+            subscriber.unregister()
+        self.wait_for(lambda: not any(p.get_num_connections() for p in self.pub.values()), 10.0,
+                      "the nodelet kept its inputs with nobody listening")
         self.assertGreaterEqual(int(d["processed pairs"]), good_clouds)
 
 
