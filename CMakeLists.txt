@@ -20,7 +20,7 @@ catkin_python_setup()
 generate_dynamic_reconfigure_options(cfg/DenseCloud.cfg)
 
 # ---- messages and services (ROS integration) ---------------------------------------------------
-add_message_files(FILES ActiveConstraint.msg)
+add_message_files(FILES ActiveConstraint.msg ToolDistance.msg)
 add_service_files(FILES SetConstraint.srv)
 generate_messages(DEPENDENCIES std_msgs geometry_msgs)
 
@@ -108,5 +108,9 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/dvrk_replay.test
               ARGS bag:=${SOFTTRACK_TEST_SCENE}/scene.bag polygon:=${SOFTTRACK_TEST_SCENE}/polygon.json
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  catkin_install_python(PROGRAMS test/rostest/tool_distance_replay_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/tool_distance_replay.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()

@@ -6,7 +6,7 @@ VENV := $(ROOT)/.venv
 PY := $(VENV)/bin/python
 WS := $(ROOT)/build/catkin_ws
 # Debian's ROS lives under /usr; the workspace overlays it. Every ROS step runs in this environment.
-ROSENV := source $(WS)/devel/setup.bash
+ROSENV := set +u && source $(WS)/devel/setup.bash
 CATKIN_ARGS := -DPYTHON_EXECUTABLE=$(PY) -DPython3_EXECUTABLE=$(PY) -DCMAKE_BUILD_TYPE=Release \
                -DCATKIN_ENABLE_TESTING=ON
 # Each test run uses its own ROS master port so that it never talks to a user's roscore.
@@ -78,3 +78,6 @@ demo: workspace
 # End-to-end latency (image arrival -> ActiveConstraint) for the exp5 bag played at 25 Hz.
 bench-pipeline: workspace
 	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay bench --scene $(ROOT)/demo/exp5
+
+bench-distance:
+	$(PY) tools/bench_tool_distance.py

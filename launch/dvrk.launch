@@ -3,7 +3,8 @@
      Inputs: /$(arg stereo_rig_name)/{left,right}/{image_raw,camera_info}.
      Outputs: /$(arg stereo_rig_name)/points2 (dense cloud), /$(arg stereo_rig_name)/left/image_rect_color,
               /softtrack/constraint, /softtrack/polygon, /softtrack/overlay,
-              /softtrack/constraint_points, /softtrack/constraint_marker. -->
+              /softtrack/constraint_points, /softtrack/constraint_marker,
+              /softtrack/tool_distance, /softtrack/tool_distance_markers. -->
 <launch>
   <arg name="stereo_rig_name" default="jhu_daVinci"/>
   <arg name="rviz" default="true"/>
@@ -21,6 +22,10 @@
   <arg name="camera_frame" default="left_frame"/>
   <arg name="rviz_args" default=""/>
   <arg name="respawn" default="true"/>
+  <!-- instrument tips (tf frames) whose distance to the constraint is published -->
+  <arg name="tool_frames" default="[psm1_tool_tip, psm2_tool_tip]"/>
+  <arg name="warn_distance" default="0.015"/>
+  <arg name="stop_distance" default="0.006"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
   <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
@@ -49,6 +54,13 @@
     <param name="scale" value="1.0"/>
     <param name="initial_polygon" value="$(arg initial_polygon)"/>
     <param name="initial_polygon_scale" value="$(eval 1.0 / float(arg('downsampling_factor')))"/>
+  </node>
+
+  <node pkg="softtrack" type="tool_distance_node" name="softtrack_tool_distance" output="screen"
+        respawn="$(arg respawn)">
+    <rosparam param="tool_frames" subst_value="true">$(arg tool_frames)</rosparam>
+    <param name="warn_distance" value="$(arg warn_distance)"/>
+    <param name="stop_distance" value="$(arg stop_distance)"/>
   </node>
 
   <node pkg="rviz" type="rviz" name="rviz" if="$(arg rviz)"

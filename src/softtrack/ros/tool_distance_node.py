@@ -1,0 +1,182 @@
+"""Tool-distance node: for each instrument tip, the distance to the active constraint's 3D points.
+
+Subscribes ``/softtrack/constraint_points`` (PointCloud2, camera frame) and
+``/softtrack/constraint`` (validity); looks the tips ``~tool_frames`` up in tf.  Publishes
+``/softtrack/tool_distance`` (softtrack/ToolDistance, one message per tip) every time new
+constraint points arrive and whenever tf moves a tip (polled at ``~rate``), and
+``/softtrack/tool_distance_markers`` (a line from each tip to its closest point, coloured by level).
+
+Parameters: ``~tool_frames`` (list; default the dVRK's PSM1/PSM2 tool tips as in softtrack's
+simulator bags), ``~warn_distance`` and ``~stop_distance`` (m), ``~max_age`` (s: an older
+constraint is UNKNOWN), ``~instrument_radius``/``~instrument_length`` (m: the instrument's own points
+around its shaft, along the tip frame's -z axis, are left out), ``~rate`` (Hz).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+import rospy
+import tf2_ros
+from geometry_msgs.msg import Point, Vector3
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from softtrack.msg import ActiveConstraint, ToolDistance
+from softtrack.ros.tracker_node import strip_frame_id
+from softtrack.tool_distance import STOP, UNKNOWN, WARN, ConstraintIndex, assess
+
+COLORS = {UNKNOWN: (0.6, 0.6, 0.6), 1: (0.2, 0.9, 0.2), WARN: (1.0, 0.8, 0.0), STOP: (1.0, 0.1, 0.1)}
+
+
+def cloud_xyz(msg: PointCloud2) -> np.ndarray:
+    """The x, y, z float32 fields of a PointCloud2 as an (N, 3) array, without a Python loop."""
+    offs = {f.name: f.offset for f in msg.fields if f.datatype == 7}  # FLOAT32
+    if not {"x", "y", "z"} <= set(offs) or msg.point_step == 0:
+        raise ValueError("cloud has no float32 x, y, z")
+    n = msg.width * msg.height
+    raw = np.frombuffer(msg.data, np.uint8, count=n * msg.point_step).reshape(n, msg.point_step) \
+        if msg.row_step == msg.width * msg.point_step else None
+    if raw is None:  # padded rows
+        rows = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.row_step)
+        raw = rows[:, :msg.width * msg.point_step].reshape(n, msg.point_step)
+    cols = [raw[:, offs[c]:offs[c] + 4].copy().view(np.float32).reshape(-1) for c in "xyz"]
+    return np.stack(cols, axis=1)
+
+
+class ToolDistanceNode:
+    def __init__(self):
+        self.tools = rospy.get_param("~tool_frames", ["psm1_tool_tip", "psm2_tool_tip"])
+        self.warn = float(rospy.get_param("~warn_distance", 0.015))
+        self.stop = float(rospy.get_param("~stop_distance", 0.006))
+        self.max_age = float(rospy.get_param("~max_age", 0.5))
+        self.radius = float(rospy.get_param("~instrument_radius", 0.0045))
+        self.length = float(rospy.get_param("~instrument_length", 0.2))
+        if not 0 < self.stop <= self.warn:
+            raise ValueError("need 0 < stop_distance <= warn_distance")
+        self.lock = threading.Lock()
+        self.index = None
+        self.cloud_frame = ""
+        self.cloud_stamp = rospy.Time(0)
+        self.valid = {}  # constraint stamp (ns) -> valid, for the clouds that come after
+        self.constraint_valid = False
+        self.last_pose = {}
+        self.tf_buffer = tf2_ros.Buffer(rospy.Duration(10.0))
+        self.tf_listener = tf2_ros.TransformListener(self.tf_buffer)
+        self.pub = rospy.Publisher("/softtrack/tool_distance", ToolDistance, queue_size=20)
+        self.pub_markers = rospy.Publisher("/softtrack/tool_distance_markers", MarkerArray, queue_size=5)
+        rospy.Subscriber("/softtrack/constraint", ActiveConstraint, self.on_constraint, queue_size=20)
+        rospy.Subscriber("/softtrack/constraint_points", PointCloud2, self.on_cloud, queue_size=2,
+                         buff_size=2 ** 24, tcp_nodelay=True)
+        rospy.Timer(rospy.Duration(1.0 / float(rospy.get_param("~rate", 50.0))), self.on_timer)
+
+    def on_constraint(self, msg):
+        with self.lock:
+            self.valid[msg.header.stamp.to_nsec()] = msg.valid
+            while len(self.valid) > 50:
+                self.valid.pop(next(iter(self.valid)))
+            if not msg.valid:  # lost: UNKNOWN from this very message on, not from the next cloud
+                self.constraint_valid = False
+        if not msg.valid:
+            self.update(force=True)
+
+    def on_cloud(self, msg):
+        try:
+            xyz = cloud_xyz(msg)
+        except ValueError as exc:
+            rospy.logerr_throttle(5.0, "tool distance: constraint points skipped: %s", exc)
+            return
+        t0 = time.perf_counter()
+        index = ConstraintIndex(xyz)
+        with self.lock:
+            self.index = index
+            self.cloud_frame = strip_frame_id(msg.header.frame_id)
+            self.cloud_stamp = msg.header.stamp
+            # an empty cloud is what the constraint cloud sends for an invalid constraint
+            self.constraint_valid = self.valid.get(msg.header.stamp.to_nsec(), len(index) > 0) and len(index) > 0
+        rospy.logdebug("tool distance: k-d tree of %d points in %.2f ms", len(index),
+                       (time.perf_counter() - t0) * 1e3)
+        self.update(force=True)
+
+    def on_timer(self, _event):
+        self.update(force=False)
+
+    def tip_pose(self, tool):
+        """(position, shaft direction) of the tip in the cloud frame, or (None, reason)."""
+        try:
+            t = self.tf_buffer.lookup_transform(self.cloud_frame, tool, rospy.Time(0))
+        except (tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException,
+                tf2_ros.InvalidArgumentException) as exc:
+            return None, None, f"no transform {self.cloud_frame} <- {tool}: {str(exc).splitlines()[0]}"
+        p = t.transform.translation
+        q = t.transform.rotation
+        x, y, z, w = q.x, q.y, q.z, q.w
+        z_axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+        return np.array([p.x, p.y, p.z]), -z_axis, t.header.stamp
+
+    def update(self, force: bool):
+        with self.lock:
+            index, frame, stamp, valid = self.index, self.cloud_frame, self.cloud_stamp, self.constraint_valid
+        if not frame:
+            return
+        markers = MarkerArray()
+        now = rospy.Time.now()
+        for k, tool in enumerate(self.tools):
+            tip, shaft, info = self.tip_pose(tool)
+            pose_stamp = info if tip is not None else now
+            key = None if tip is None else tuple(np.round(tip, 5))
+            if not force and key == self.last_pose.get(tool):
+                continue
+            self.last_pose[tool] = key
+            age = (now - stamp).to_sec()
+            a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
+                       self.length, no_tip_reason=info if tip is None else "")
+            msg = ToolDistance()
+            msg.header.frame_id = frame
+            msg.header.stamp = pose_stamp if pose_stamp != rospy.Time(0) else now
+            msg.tool_frame = tool
+            msg.level, msg.level_name, msg.reason = a.level, a.level_name, a.reason
+            msg.distance = a.distance
+            if tip is not None:
+                msg.tip = Point(*tip)
+            if a.closest is not None:
+                msg.closest_point = Point(*a.closest)
+                msg.direction = Vector3(*a.direction)
+            msg.constraint_stamp = stamp
+            msg.constraint_age = age
+            msg.constraint_points = len(index) if index is not None else 0
+            self.pub.publish(msg)
+            markers.markers.append(self.marker(k, msg, a, tip))
+        if markers.markers:
+            self.pub_markers.publish(markers)
+
+    def marker(self, k, msg, a, tip):
+        m = Marker()
+        m.header = msg.header
+        m.ns, m.id = "softtrack_tool_distance", k
+        m.type = Marker.LINE_LIST
+        m.pose.orientation.w = 1.0
+        m.scale.x = 0.0008
+        m.lifetime = rospy.Duration(0.5)
+        r, g, b = COLORS[a.level]
+        m.color = ColorRGBA(r, g, b, 1.0)
+        if tip is not None and a.closest is not None:
+            m.action = Marker.ADD
+            m.points = [Point(*tip), Point(*a.closest)]
+        else:
+            m.action = Marker.DELETE
+        return m
+
+
+def main():
+    rospy.init_node("softtrack_tool_distance")
+    try:
+        ToolDistanceNode()
+    except ValueError as exc:
+        rospy.logfatal("softtrack tool distance: bad parameter: %s", exc)
+        raise SystemExit(2)
+    rospy.spin()

@@ -1,0 +1,71 @@
+"""Tool-tip distance against known geometry, and the cases that must say UNKNOWN."""
+
+import numpy as np
+import pytest
+
+from softtrack.tool_distance import (OK, STOP, UNKNOWN, WARN, ConstraintIndex, assess, level_for,
+                                     outside_instrument)
+
+
+def plane(n=200, z=0.08, half=0.01):
+    """An n x n grid of points on the plane Z = z, 2*half wide, as a stereo cloud of tissue would be."""
+    g = np.linspace(-half, half, n)
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], axis=1)
+
+
+def test_distance_closest_point_and_direction_to_a_plane():
+    idx = ConstraintIndex(plane())
+    tip = np.array([0.002, -0.001, 0.07])  # 10 mm in front of the plane, over its interior
+    a = assess(idx, tip, True, 0.0, 0.5, 0.015, 0.006)
+    assert a.distance == pytest.approx(0.010, abs=1e-4)
+    assert np.allclose(a.closest[:2], tip[:2], atol=1e-4) and a.closest[2] == pytest.approx(0.08)
+    assert np.allclose(a.direction, [0, 0, -1], atol=0.01)  # from the tissue towards the tip (grid: 0.1 mm)
+    assert a.level == WARN
+    # beside the patch: the closest point is on its edge
+    a = assess(idx, np.array([0.03, 0.0, 0.08]), True, 0.0, 0.5, 0.015, 0.006)
+    assert a.distance == pytest.approx(0.02, abs=1e-4) and a.level == OK
+    assert a.closest[0] == pytest.approx(0.01)
+
+
+def test_levels_from_the_two_thresholds():
+    assert level_for(0.020, 0.015, 0.006) == OK
+    assert level_for(0.015, 0.015, 0.006) == WARN
+    assert level_for(0.006, 0.015, 0.006) == STOP
+    assert level_for(float("nan"), 0.015, 0.006) == UNKNOWN
+
+
+@pytest.mark.parametrize("index, tip, valid, age, words", [
+    (None, np.zeros(3), True, 0.0, "no constraint"),
+    ("plane", np.zeros(3), False, 0.0, "not valid"),
+    ("plane", np.zeros(3), True, 1.0, "old"),
+    ("empty", np.zeros(3), True, 0.0, "no 3D points"),
+    ("plane", None, True, 0.0, "no transform"),
+])
+def test_unknown_is_never_ok(index, tip, valid, age, words):
+    idx = {None: None, "plane": ConstraintIndex(plane(20)), "empty": ConstraintIndex(np.zeros((0, 3)))}[index]
+    a = assess(idx, tip, valid, age, 0.5, 0.015, 0.006)
+    assert a.level == UNKNOWN and words in a.reason and np.isnan(a.distance)
+
+
+def test_the_instruments_own_points_are_left_out():
+    tissue = plane(100)
+    tip = np.array([0.0, 0.0, 0.074])  # 6 mm above the tissue
+    shaft = np.array([0.0, 0.0, -1.0])  # the shaft goes back towards the camera
+    instrument = np.stack([np.zeros(50), np.zeros(50), np.linspace(0.074, 0.03, 50)], axis=1)
+    idx = ConstraintIndex(np.vstack([tissue, instrument]))
+    naive = assess(idx, tip, True, 0.0, 0.5, 0.015, 0.005)
+    assert naive.distance < 1e-6 and naive.level == STOP  # the tip's own points
+    a = assess(idx, tip, True, 0.0, 0.5, 0.015, 0.005, shaft_dir=shaft, radius=0.004, length=0.2)
+    assert a.distance == pytest.approx(0.006, abs=2e-4) and a.level == WARN
+    assert outside_instrument(instrument, tip, shaft, 0.004, 0.2).sum() == 0
+
+
+def test_fifty_thousand_points_query_is_a_tree_query():
+    rng = np.random.default_rng(0)
+    idx = ConstraintIndex(rng.uniform(-0.02, 0.02, (50000, 3)) + [0, 0, 0.08])
+    tips = rng.uniform(-0.03, 0.03, (20, 3)) + [0, 0, 0.06]
+    for tip in tips:
+        d, q = idx.closest(tip)
+        brute = np.min(np.linalg.norm(idx.points - tip, axis=1))
+        assert d == pytest.approx(brute)
