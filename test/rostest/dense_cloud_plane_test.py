@@ -216,6 +216,19 @@ class DenseCloudPlaneTest(unittest.TestCase):
         self.assertTrue(got, "no cloud after the bad inputs: nodelet dead or stuck")
         self.assert_plane(got[-1])
 
+        if not self.exact:
+            # dynamic_reconfigure: full resolution from the next pair on (disparity range 32 covers 20 px).
+            import dynamic_reconfigure.client
+            client = dynamic_reconfigure.client.Client(NS + "dense_cloud", timeout=10.0)
+            client.update_configuration({"downsampling_factor": 1})
+            full_resolution = self.publish_phase(1.0)
+            full = self.clouds_with(full_resolution)
+            self.assertTrue(full, "no cloud after reconfiguring")
+            self.assertEqual((full[-1].width, full[-1].height), (WIDTH, HEIGHT))
+            depth = cloud_depth(full[-1])[:, 80:]
+            self.assertAlmostEqual(float(np.nanmedian(depth)), PLANE_DEPTH_M, delta=0.01 * PLANE_DEPTH_M)
+            good_again += full_resolution
+
         # Diagnostics count each kind of drop (published about once a second).
         good_clouds = len(self.clouds_with(good + good_again))
         deadline = time.time() + 5.0
