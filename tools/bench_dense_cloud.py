@@ -91,7 +91,9 @@ def pipelines():
         runs.append(("stereo_image_proc equal settings: " + label,
                      [("stereo_image_proc/disparity", "/sip_%s/disparity_node" % algorithm, sip_remaps, sip),
                       ("stereo_image_proc/point_cloud2", "/sip_%s/point_cloud_node" % algorithm, sip_remaps,
-                       {"approximate_sync": True, "queue_size": 5})]))
+                       # A long queue: point_cloud2 pairs each disparity with its left image, and a
+                       # slow disparity would otherwise find that image gone from a short queue.
+                       {"approximate_sync": True, "queue_size": 100})]))
     return runs
 
 
@@ -253,6 +255,8 @@ def run_pipeline(label, nodelets, frames, rate_hz, speed):
                       latency_median_ms=float(np.median(latency_ms)),
                       latency_p99_ms=float(np.percentile(latency_ms, 99)))
     result["cpu_percent"] = 100.0 * (cpu_end[1] - cpu_start[1]) / (cpu_end[0] - cpu_start[0])
+    # CPU time per cloud varies much less with other work on the machine than Hz and latency do.
+    result["cpu_ms_per_cloud"] = 1000.0 * (cpu_end[1] - cpu_start[1]) / max(len(arrivals), 1)
     result["player_cpu_percent"] = 100.0 * (player_end - player_start) / (cpu_end[0] - cpu_start[0])
     result["diagnostics"] = diagnostics
     result["load_average"] = os.getloadavg()[0]  # other work on the machine skews the figures
@@ -296,9 +300,9 @@ def main(argv=None):
             results.append(r)
             if "hz" in r:
                 print("%-80s %6.1f Hz  latency median %6.1f ms  p99 %6.1f ms  clouds %d/%d  CPU %3.0f %% "
-                      "(player %3.0f %%)  load %.1f" % (label, r["hz"], r["latency_median_ms"], r["latency_p99_ms"],
-                                                     r["clouds"], r["pairs"], r["cpu_percent"],
-                                                     r["player_cpu_percent"], r["load_average"]),
+                      "= %4.0f ms/cloud (player %3.0f %%)  load %.1f"
+                      % (label, r["hz"], r["latency_median_ms"], r["latency_p99_ms"], r["clouds"], r["pairs"],
+                         r["cpu_percent"], r["cpu_ms_per_cloud"], r["player_cpu_percent"], r["load_average"]),
                       flush=True)
             else:
                 print("%-80s no clouds (%d/%d)" % (label, r["clouds"], r["pairs"]), flush=True)
