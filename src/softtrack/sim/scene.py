@@ -48,7 +48,8 @@ class FrameState:
     cylinders: List[Cylinder]
     tip_world: Optional[np.ndarray]  # jaw-tip midpoint, mm
     tool_axes: Optional[np.ndarray]  # 3x3 world rotation of the tool-tip frame (z along the jaws)
-    effects: Effects
+    effects: Effects  # of the left view
+    right_noise_offset: tuple  # the right view differs only in its noise
     light: np.ndarray
 
 
@@ -103,7 +104,7 @@ class Scene:
         """Draw the surgeon's polygon on frame 0 and back-project it onto the surface."""
         rig = self.rig
         st = self.state(0)
-        s, points, sample, _ = self.renderer.intersect_surface(st.grid, st.pose)
+        _, points, sample, _ = self.renderer.intersect_surface(st.grid, st.pose)
         uv_nodes = np.stack([points[0] - sample[..., 3], points[1] - sample[..., 4]], -1)
         centre = np.array([rig.cx + self.rng.uniform(-0.06, 0.06) * rig.width,
                            rig.cy + self.rng.uniform(-0.06, 0.06) * rig.height])
@@ -170,11 +171,11 @@ class Scene:
         effects = Effects(exposure=auto * sc.exposure, smoke_density=sc.smoke, smoke_time_s=t,
                           blur_px=blur, noise_sigma=sc.noise_sigma * math.sqrt(max(auto * sc.exposure, 0.3)),
                           noise_offset=tuple(int(v) for v in frame_rng.integers(0, 64, 2)))
-        self._right_noise = tuple(int(v) for v in frame_rng.integers(0, 64, 2))
+        right_noise = tuple(int(v) for v in frame_rng.integers(0, 64, 2))
         light = pose.C + pose.R @ np.array([self.rig.baseline_mm / 2, -2.5, 0.0])
         return FrameState(index=index, time_s=t, pose=pose, grid=grid,
                           hgrid=np.ascontiguousarray(grid[..., :3]), cylinders=cylinders, tip_world=tip,
-                          tool_axes=axes, effects=effects, light=light)
+                          tool_axes=axes, effects=effects, right_noise_offset=right_noise, light=light)
 
     def _place_tool(self, tool: Tool, surface: SurfaceState, pose: CameraPose):
         """Tip position, tool axes and the deformation the tool makes."""
@@ -236,7 +237,7 @@ class Scene:
                want_depth: bool = True) -> FrameResult:
         st = self.state(index)
         fx_left = st.effects
-        fx_right = replace(st.effects, noise_offset=self._right_noise)
+        fx_right = replace(st.effects, noise_offset=st.right_noise_offset)
         if not effects:
             fx_left = fx_right = Effects(exposure=st.effects.exposure)
         right_pose = st.pose.right(self.rig)
