@@ -346,6 +346,19 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     drop("image size mismatch", detail.str());
     return;
   }
+  for (const sensor_msgs::Image* image : { left_image.get(), right_image.get() })
+  {
+    // cv_bridge trusts step and data: a short buffer would be read past its end.
+    const std::size_t row_bytes = static_cast<std::size_t>(image->width) * enc::numChannels(image->encoding);
+    if (image->step < row_bytes || image->data.size() < static_cast<std::size_t>(image->step) * image->height)
+    {
+      std::ostringstream detail;
+      detail << image->width << "x" << image->height << " " << image->encoding << " image with step "
+             << image->step << " and " << image->data.size() << " bytes of data";
+      drop("malformed image", detail.str());
+      return;
+    }
+  }
   // StereoCameraModel asserts (aborting the whole manager) unless both cameras share a frame and
   // fx, fy, cy: check those first. The right camera's frame is irrelevant here (the cloud is in the
   // left frame) and the dVRK gives each camera its own, so the model gets the left one.

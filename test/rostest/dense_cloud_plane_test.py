@@ -122,7 +122,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
                 self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def publish_phase(self, seconds, left=None, right=None, left_info=None, right_info=None,
-                      right_offset=0.0, encoding="bgr8", publish_right=True):
+                      right_offset=0.0, encoding="bgr8", publish_right=True, truncate_right=False):
         """Publish pairs at RATE_HZ for `seconds`; returns the left stamps used."""
         left = self.left if left is None else left
         right = self.right if right is None else right
@@ -139,7 +139,10 @@ class DenseCloudPlaneTest(unittest.TestCase):
             self.pub["right_info"].publish(ri)
             self.pub["left"].publish(image_msg(left, stamp, encoding))
             if publish_right:
-                self.pub["right"].publish(image_msg(right, right_stamp, encoding, RIGHT_FRAME_ID))
+                msg = image_msg(right, right_stamp, encoding, RIGHT_FRAME_ID)
+                if truncate_right:  # header says 640x480, data holds half of it
+                    msg.data = msg.data[:len(msg.data) // 2]
+                self.pub["right"].publish(msg)
             stamps.append(stamp)
             rate.sleep()
         time.sleep(0.3)  # let the last pair through before the next phase
@@ -187,6 +190,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
         phases = {
             "images of different sizes": dict(right=narrow),
             "unsupported encoding": dict(left=gray16, right=gray16, encoding="mono16"),
+            "truncated image data": dict(truncate_right=True),
             "zero focal length": dict(
                 left_info=camera_info(rospy.Time(), right=False, focal=0.0),
                 right_info=camera_info(rospy.Time(), right=True, focal=0.0)),
@@ -196,7 +200,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
             # Half a frame period: no right stamp is ever within max_stamp_difference of a left one.
             "stamps half a frame apart": dict(right_offset=0.5 / RATE_HZ),
         }
-        expected = ["dropped: image size mismatch", "dropped: unsupported encoding",
+        expected = ["dropped: image size mismatch", "dropped: unsupported encoding", "dropped: malformed image",
                     "dropped: invalid camera_info", "dropped: not synchronized",
                     "dropped: inputs never synchronized"]
         if self.exact:  # ExactTime never pairs unequal stamps: the watchdog reports them
