@@ -85,10 +85,11 @@ if(CATKIN_ENABLE_TESTING)
   add_dependencies(test_disparity_to_cloud ${PROJECT_NAME}_gencfg)
   target_compile_definitions(test_disparity_to_cloud PRIVATE
                              SOFTTRACK_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
-  catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py
+  catkin_install_python(PROGRAMS test/rostest/dense_cloud_plane_test.py test/rostest/dense_cloud_sim_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/dense_cloud_plane.test DEPENDENCIES softtrack_nodelets)
   add_rostest(test/rostest/dense_cloud_exact.test DEPENDENCIES softtrack_nodelets)
+  add_rostest(test/rostest/dense_cloud_sim.test DEPENDENCIES softtrack_nodelets)
   catkin_add_gtest(test_polygon_select test/cpp/test_polygon_select.cpp)
   target_link_libraries(test_polygon_select softtrack_polygon_select ${catkin_LIBRARIES})
   # Tracker node: real tissue under a known motion, services, malformed images.
