@@ -81,7 +81,8 @@ class DvrkReplayTest(unittest.TestCase):
             last_count = n
 
         with lock:
-            got = dict(constraints)
+            # the frames' constraints (the watchdog's "lost" messages carry other stamps)
+            got = {s: m for s, m in constraints.items() if s in gt}
             pts = dict(clouds)
         self.assertGreaterEqual(len(got), 0.95 * n_frames, f"{len(got)} constraints for {n_frames} frames")
         jac, false_claims = [], 0

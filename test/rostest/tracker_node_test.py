@@ -167,6 +167,15 @@ class TrackerNodeTest(unittest.TestCase):
         self.assertEqual(bad_count, 5, after)
         self.assertEqual(size_count, 1, after)
 
+    def test_4_watchdog_marks_the_constraint_lost_when_input_stops(self):
+        sent = self.stream(range(40, 50))  # stream() waits 1 s after the last frame
+        last = sent[-1][1].to_nsec()
+        with self.lock:
+            later = [m for s, m in self.received.items() if s > last]
+        self.assertTrue(later, "no ActiveConstraint after the input stopped")
+        self.assertTrue(all(not m.valid for m in later))
+        self.assertIn("lost", [m.phase for m in later])
+
 
 if __name__ == "__main__":
     rostest.rosrun("softtrack", "tracker_node", TrackerNodeTest)

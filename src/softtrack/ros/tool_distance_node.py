@@ -65,6 +65,7 @@ class ToolDistanceNode:
         self.valid = {}  # constraint stamp (ns) -> valid, for the clouds that come after
         self.constraint_valid = False
         self.last_pose = {}
+        self.last_level = {}
         self.tf_buffer = tf2_ros.Buffer(rospy.Duration(10.0))
         self.tf_listener = tf2_ros.TransformListener(self.tf_buffer)
         self.pub = rospy.Publisher("/softtrack/tool_distance", ToolDistance, queue_size=20)
@@ -129,12 +130,14 @@ class ToolDistanceNode:
             tip, shaft, info = self.tip_pose(tool)
             pose_stamp = info if tip is not None else now
             key = None if tip is None else tuple(np.round(tip, 5))
-            if not force and key == self.last_pose.get(tool):
-                continue
-            self.last_pose[tool] = key
             age = (now - stamp).to_sec()
             a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
                        self.length, no_tip_reason=info if tip is None else "")
+            # publish on new points, on a moved tip, and on any change of level (a constraint that
+            # goes stale must turn UNKNOWN even when nothing moves)
+            if not force and key == self.last_pose.get(tool) and a.level == self.last_level.get(tool):
+                continue
+            self.last_pose[tool], self.last_level[tool] = key, a.level
             msg = ToolDistance()
             msg.header.frame_id = frame
             msg.header.stamp = pose_stamp if pose_stamp != rospy.Time(0) else now

@@ -117,6 +117,7 @@ class TrackerNode:
         self.last_error = ""
         self.last_ms = float("nan")
         self.last_polygon = None  # the last claimed AC, input pixels (to follow a size change)
+        self.last_frame_id = ""
 
         self.pub_constraint = rospy.Publisher("~constraint", ActiveConstraint, queue_size=10)
         self.pub_polygon = rospy.Publisher("~polygon", PolygonStamped, queue_size=10)
@@ -139,6 +140,13 @@ class TrackerNode:
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
         rospy.Timer(rospy.Duration(1.0), self.publish_diagnostics)
+        # watchdog (wall clock: a paused bag stops ROS time): no image for 2.5 frame periods (at
+        # least ~watchdog_min_timeout) and the constraint is declared lost, even with no input
+        self.watchdog_min_timeout = float(rospy.get_param("~watchdog_min_timeout", 0.1))
+        self.last_image_wall = None
+        self.frame_period = deque(maxlen=25)
+        self.watchdog_fired = False
+        threading.Thread(target=self.watchdog_loop, name="softtrack-watchdog", daemon=True).start()
         rospy.on_shutdown(self.tracker.close)
 
     # ------------------------------------------------------------------ services
@@ -208,7 +216,41 @@ class TrackerNode:
         conv = ENCODINGS[msg.encoding]
         return np.ascontiguousarray(img) if conv is None else cv2.cvtColor(img, getattr(cv2, "COLOR_" + conv))
 
+    def watchdog_timeout(self) -> float:
+        period = float(np.median(self.frame_period)) if self.frame_period else 0.04
+        return max(self.watchdog_min_timeout, 2.5 * period)
+
+    def watchdog_loop(self):
+        while not rospy.is_shutdown():
+            time.sleep(0.02)
+            try:
+                self.watchdog()
+            except rospy.ROSException:  # shutting down
+                return
+
+    def watchdog(self):
+        """Publishes an invalid ActiveConstraint (phase "lost") once the input has stopped."""
+        last = self.last_image_wall
+        if last is None or self.watchdog_fired or time.monotonic() - last < self.watchdog_timeout():
+            return
+        self.watchdog_fired = True
+        out = ActiveConstraint()
+        out.header.stamp = rospy.Time.now()
+        out.header.frame_id = self.last_frame_id
+        out.phase, out.valid = "lost", False
+        out.reliability = out.tracker_reliability = float("nan")
+        out.image_width, out.image_height = self.size or (0, 0)
+        self.pub_constraint.publish(out)
+        rospy.logwarn_throttle(5.0, "softtrack: no image for %.2f s: constraint marked lost",
+                               time.monotonic() - last)
+
     def process(self, msg):
+        now = time.monotonic()
+        if self.last_image_wall is not None and not self.watchdog_fired:
+            self.frame_period.append(now - self.last_image_wall)
+        self.last_image_wall = now
+        self.watchdog_fired = False
+        self.last_frame_id = strip_frame_id(msg.header.frame_id)
         self.counts["received"] += 1
         frame = self.to_bgr(msg)
         if frame is None:
