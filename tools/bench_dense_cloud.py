@@ -32,6 +32,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_BAG = os.path.join(REPO, "build", "bench", "stereo_1280x720.bag")
 NS = "/jhu_daVinci"
 WARMUP_PAIRS = 25  # first second: matcher allocation, remap tables, connections
+PRIORITY = [0]  # --autogroup-nice
 
 # Equal settings for both implementations, at full resolution of 1280x720 (disparities up to ~95 px).
 EQUAL_BM = dict(block=15, disparities=128, uniqueness=15, texture=10, speckle_size=100, speckle_range=4,
@@ -95,6 +96,13 @@ def pipelines():
                        # slow disparity would otherwise find that image gone from a short queue.
                        {"approximate_sync": True, "queue_size": 100})]))
     return runs
+
+
+def set_autogroup_nice(pid, nice):
+    """Scheduling weight of a process's autogroup (Linux: plain `nice` does not count across
+    sessions, and every process here has its own session). Needs root for negative values."""
+    with open("/proc/%s/autogroup" % pid, "w") as f:
+        f.write(str(nice))
 
 
 def free_port():
@@ -172,6 +180,8 @@ def run_pipeline(label, nodelets, frames, rate_hz, speed):
     manager = subprocess.Popen(["rosrun", "nodelet", "nodelet", "manager", "__name:=" + manager_name.lstrip("/")],
                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     loaders = []
+    if PRIORITY[0]:
+        set_autogroup_nice(manager.pid, PRIORITY[0])
     try:
         for nodelet_type, name, remaps, params in nodelets:
             for key, value in params.items():
@@ -268,7 +278,17 @@ def main(argv=None):
     parser.add_argument("--bag", default=DEFAULT_BAG)
     parser.add_argument("--speed", type=float, default=1.0, help="play the bag this many times faster")
     parser.add_argument("--only", default="", help="run only pipelines whose label contains this text")
+    parser.add_argument("--autogroup-nice", type=int, default=0,
+                        help="on a shared machine: scheduling priority (-20..19, Linux autogroup) of the "
+                             "pipelines and the player, the same for every pipeline (default 0: unchanged)")
     args = parser.parse_args(argv)
+    if args.autogroup_nice:
+        try:
+            set_autogroup_nice("self", args.autogroup_nice)
+        except OSError as error:
+            print("bench_dense_cloud: error: cannot set the autogroup priority (%s)" % error, file=sys.stderr)
+            return 2
+        PRIORITY[0] = args.autogroup_nice
     if not os.path.isfile(args.bag):
         print("bench_dense_cloud: error: no bag %s (make it with tools/make_stereo_bag.py)" % args.bag,
               file=sys.stderr)
@@ -283,8 +303,9 @@ def main(argv=None):
 
         rospy.init_node("bench_dense_cloud", disable_signals=True)
         print("bench_dense_cloud: %d pairs %dx%d at %.1f Hz x %.1f, %d warm-up pairs not counted; host %s, "
-              "%d cores" % (len(frames), frames[0][0][0].width, frames[0][0][0].height, rate_hz, args.speed,
-                            WARMUP_PAIRS, socket.gethostname(), os.cpu_count()))
+              "%d cores, autogroup nice %d" % (len(frames), frames[0][0][0].width, frames[0][0][0].height,
+                                               rate_hz, args.speed, WARMUP_PAIRS, socket.gethostname(),
+                                               os.cpu_count(), args.autogroup_nice))
         results = []
         for label, nodelets in pipelines():
             if args.only and args.only not in label:
