@@ -114,4 +114,8 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tool_distance_replay.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  catkin_install_python(PROGRAMS test/rostest/rviz_screenshot_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/rviz_screenshot.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()
