@@ -64,11 +64,11 @@ clean:
 
 # Dense stereo cloud: softtrack/DenseCloudNodelet vs stereo_image_proc on the same 1280x720 bag
 # (made once from the SurgT pairs); prints Hz and latency (median, p99). See docs/dense_cloud.md.
-# (ROS's setup.bash reads unset variables, hence set +u.)
+# On a shared machine: BENCH_CLOUD_ARGS="--autogroup-nice -10".
 .PHONY: bench-cloud
 bench-cloud:
 	test -f $(ROOT)/build/bench/stereo_1280x720.bag || $(PY) tools/make_stereo_bag.py
-	set +u && $(ROSENV) && $(PY) tools/bench_dense_cloud.py $(BENCH_CLOUD_ARGS)
+	$(ROSENV) && $(PY) tools/bench_dense_cloud.py $(BENCH_CLOUD_ARGS)
 
 # The main job: a simulator bag (exp5, made once) through dvrk.launch with rviz (on Xvfb when
 # there is no display); leaves the scored constraint topic, an overlay video and a screenshot in demo/.
