@@ -14,6 +14,9 @@ Pipelines:
   as stereo_image_proc's SGBM with fullDP false): softtrack (~rectified, downsampling_factor 1) vs
   stereo_image_proc/disparity + stereo_image_proc/point_cloud2.
 
+On a machine shared with other work, --autogroup-nice -10 gives the pipelines and the player the same
+raised scheduling priority (Linux autogroups: plain `nice` has no effect across sessions).
+
 The bag comes from tools/make_stereo_bag.py (its pairs are rectified, so image_raw can be fed to
 stereo_image_proc as image_rect).
 """
