@@ -118,4 +118,7 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/rviz_screenshot.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  catkin_install_python(PROGRAMS test/rostest/define_constraint_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/define_constraint.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
 endif()

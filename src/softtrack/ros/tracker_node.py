@@ -45,6 +45,9 @@ from softtrack.tracker import FrameError, Tracker
 MAX_VERTICES = 256
 #: recent frames kept so that a polygon drawn on an older frame can be applied where it was drawn
 FRAME_HISTORY = 25
+#: and one frame a second for a minute: a surgeon takes a while to draw (bounded memory: ~40 MB at
+#: 640x360); a polygon on one of these becomes the surgeon's template and is re-found by matching
+KEYFRAMES, KEYFRAME_PERIOD = 60, 1.0
 ENCODINGS = {"bgr8": None, "rgb8": "RGB2BGR", "bgra8": "BGRA2BGR", "rgba8": "RGBA2BGR"}
 
 
@@ -110,6 +113,7 @@ class TrackerNode:
         self.lock = threading.Lock()  # guards the tracker against service calls
         self.pending_polygon = None  # (polygon, stamp or None) to apply on the next frame
         self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, frame)
+        self.keyframes = deque(maxlen=KEYFRAMES)  # (stamp, frame), one a second
         self.defined = False
         self.size = None
         self.new_size, self.new_size_count = None, 0
@@ -157,9 +161,9 @@ class TrackerNode:
         with self.lock:
             size = self.size
             stamp = None if req.stamp.is_zero() else req.stamp
-            if stamp is not None and not any(s == stamp for s, _ in self.history):
+            if stamp is not None and not any(s == stamp for s, _ in list(self.history) + list(self.keyframes)):
                 return SetConstraintResponse(False, f"unknown stamp {stamp.to_sec():.6f}: not among the "
-                                                    f"last {FRAME_HISTORY} frames")
+                                                    f"frames of the last {KEYFRAMES * KEYFRAME_PERIOD:.0f} s")
         if size is None:
             return SetConstraintResponse(False, "no image received yet: the polygon cannot be checked")
         try:
@@ -262,6 +266,9 @@ class TrackerNode:
                     return
             self.size = size
             self.history.append((msg.header.stamp, frame))
+            if not self.keyframes or (msg.header.stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
+                    or msg.header.stamp < self.keyframes[-1][0]:
+                self.keyframes.append((msg.header.stamp, frame))
             pending, self.pending_polygon = self.pending_polygon, None
             try:
                 if pending is not None:
@@ -294,21 +301,29 @@ class TrackerNode:
             self.pub_overlay.publish(out)
 
     def define(self, pending, current_stamp):
-        """Starts tracking a new AC: on the frame it was drawn on, then forward to the current one."""
+        """Starts tracking a new AC on the frame it was drawn on, then brings it to the current one:
+        by tracking through the frames since, or, from an older keyframe, by re-initialization
+        (the drawn frame is the surgeon's template)."""
         poly, stamp = pending
         frames = list(self.history)
-        start = 0
+        idx = len(frames) - 1
         if stamp is not None:
-            idx = [i for i, (s, _) in enumerate(frames) if s == stamp]
-            if not idx:
-                rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
-                start = len(frames) - 1
+            recent = [i for i, (s, _) in enumerate(frames) if s == stamp]
+            if recent:
+                idx = recent[0]
             else:
-                start = idx[0]
-        else:
-            start = len(frames) - 1
-        result = self.tracker.init(frames[start][1], poly)
-        for _, f in frames[start + 1:]:
+                key = [f for s, f in self.keyframes if s == stamp]
+                if key:
+                    self.tracker.init(key[0], poly)
+                    self.tracker.force_reinit()
+                    result = self.tracker.update(frames[-1][1])
+                    self.defined = True
+                    rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s "
+                                  "old; re-finding it now", len(poly), (current_stamp - stamp).to_sec())
+                    return result
+                rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
+        result = self.tracker.init(frames[idx][1], poly)
+        for _, f in frames[idx + 1:]:
             result = self.tracker.update(f)
         self.defined = True
         rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))

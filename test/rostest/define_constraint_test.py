@@ -1,0 +1,91 @@
+#!/usr/bin/python3
+# (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
+"""rostest: `rosrun softtrack define_constraint` on a virtual display, clicked with xdotool.
+
+Frames of real tissue stream to the tracker node (no AC defined); the tool opens its window on the
+latest frame; four clicks around the window's centre and Enter send the polygon; the tracker must
+then publish a valid ActiveConstraint with those four vertices, in the middle of the image."""
+import os
+import subprocess
+import threading
+import time
+import unittest
+
+import cv2
+import numpy as np
+import rospy
+import rostest
+from cv_bridge import CvBridge
+from sensor_msgs.msg import Image
+
+from softtrack.msg import ActiveConstraint
+from softtrack.synthetic import make_sequence
+
+
+def xdotool(display, *args):
+    env = dict(os.environ, DISPLAY=display)
+    return subprocess.run(["xdotool", *args], env=env, capture_output=True, text=True, timeout=20)
+
+
+class DefineConstraintTest(unittest.TestCase):
+    def test_click_a_polygon(self):
+        rospy.init_node("define_constraint_test")
+        display = rospy.get_param("~display")
+        frames = [cv2.resize(f, (640, 360), interpolation=cv2.INTER_AREA) for f in make_sequence(20).frames]
+        pub = rospy.Publisher("/camera/image_rect_color", Image, queue_size=2)
+        bridge, stop = CvBridge(), threading.Event()
+        valid = []
+        rospy.Subscriber("/softtrack/constraint", ActiveConstraint,
+                         lambda m: valid.append(m) if m.valid else None, queue_size=50)
+
+        def stream():
+            i = 0
+            while not stop.is_set() and not rospy.is_shutdown():
+                msg = bridge.cv2_to_imgmsg(frames[i % len(frames)], "bgr8")
+                msg.header.stamp, msg.header.frame_id = rospy.Time.now(), "left_frame"
+                pub.publish(msg)
+                i += 1
+                time.sleep(0.1)
+
+        threading.Thread(target=stream, daemon=True).start()
+        env = dict(os.environ, DISPLAY=display)
+        tool = subprocess.Popen(["rosrun", "softtrack", "define_constraint", "image:=/camera/image_rect_color"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            window = ""
+            deadline = time.time() + 40
+            while time.time() < deadline and not window:
+                time.sleep(1.0)
+                window = xdotool(display, "search", "--name", "define the active constraint").stdout.split()
+                window = window[0] if window else ""
+            self.assertTrue(window, "the tool's window never appeared")
+            time.sleep(2.0)  # the first draw
+            geo = dict(l.split("=") for l in xdotool(display, "getwindowgeometry", "--shell", window).stdout.split())
+            x0, y0, w, h = (int(geo[k]) for k in ("X", "Y", "WIDTH", "HEIGHT"))
+            cx, cy = x0 + w // 2, y0 + h // 2
+            for dx, dy in ((-60, -40), (60, -40), (70, 40), (-50, 45)):
+                xdotool(display, "mousemove", str(cx + dx), str(cy + dy), "click", "1")
+                time.sleep(0.3)
+            # a real key press (XTEST) to the focused window: Tk ignores synthetic (--window) events
+            xdotool(display, "windowfocus", "--sync", window)
+            xdotool(display, "key", "Return")
+            deadline = time.time() + 20
+            while time.time() < deadline and not valid:
+                time.sleep(0.5)
+        finally:
+            stop.set()
+            tool.terminate()
+            try:
+                out = tool.communicate(timeout=10)[0]
+            except subprocess.TimeoutExpired:
+                tool.kill()
+                out = tool.communicate()[0]
+        self.assertTrue(valid, "no valid ActiveConstraint after the clicks; tool said:\n" + out[-2000:])
+        poly = np.array([[p.x, p.y] for p in valid[0].polygon])
+        self.assertEqual(len(poly), 4)
+        centre = poly.mean(axis=0)
+        self.assertTrue(160 < centre[0] < 480 and 90 < centre[1] < 270, f"polygon centre {centre}")
+
+
+if __name__ == "__main__":
+    rostest.rosrun("softtrack", "define_constraint", DefineConstraintTest)
