@@ -147,8 +147,13 @@ def check_targets(average: dict) -> List[dict]:
             passed = value >= limit
         else:
             passed = value <= limit
-        checks.append({"key": key, "target": f"{description} {comparison} {limit:g}",
-                       "value": value, "passed": passed})
+        check = {"key": key, "target": f"{description} {comparison} {limit:g}",
+                 "value": value, "passed": passed}
+        if key == "recovery_max_frames" and value is not None:
+            recovery = average["recovery"]
+            check["detail"] = (f"max {fmt(value)} (mean {fmt(recovery['mean_frames'], 1)},"
+                               f" {recovery['late']} of {recovery['events']} events late)")
+        checks.append(check)
     return checks
 
 
@@ -156,10 +161,40 @@ def _verdict(passed) -> str:
     return {True: "PASS", False: "FAIL", None: "not measured"}[passed]
 
 
+def recovery_cell(run: dict) -> str:
+    """Mean recovery frames with how many of the events recovered at all, e.g. "2.5 (2/3)"."""
+    events = run.get("recovery_events")
+    if events is None:  # an average row
+        events = []
+        recovery = run["recovery"]
+        total, done = recovery["events"], recovery["recovered"]
+    else:
+        total, done = len(events), sum(e["frames"] is not None for e in events)
+    if not total:
+        return "no events"
+    if not done:
+        return f"none ({done}/{total})"
+    return f"{fmt(run['recovery_mean_frames'], 1)} ({done}/{total})"
+
+
+def recovery_events_table(rows, scenarios, method, markdown=False) -> str:
+    """Every recovery event of ``method``: when the AC was half visible again, how long it took."""
+    body = []
+    for scenario in scenarios:
+        run = rows.get(scenario, {}).get(method)
+        for e in (run or {}).get("recovery_events", []):
+            body.append((scenario, e["visible_again"], fmt(e["recovered_at"]), fmt(e["frames"]),
+                         fmt(e["window"])))
+    if not body:
+        return "no events"
+    return table(("scenario", "half visible again at frame", "recovered at (J >= 0.5)",
+                  "frames", "frames available if not recovered"), body, markdown)
+
+
 def summary_table(rows, scenarios, methods, markdown=False) -> str:
     headers = ("scenario", "method", "mean J visible", "mean J claimed", "F1@0.5 strict",
                "F1@0.5 thesis", "F1@0.8 strict", "F1@0.8 thesis", "TO/OFV claimed %",
-               "recovery mean", "ms median", "ms p99")
+               "recovery mean (recovered/events)", "ms median", "ms p99")
     body = []
     for scenario in list(scenarios) + ["average"]:
         for method in methods:
@@ -175,7 +210,7 @@ def summary_table(rows, scenarios, methods, markdown=False) -> str:
             body.append((scenario, method, fmt(r["mean_jaccard_visible"]),
                          fmt(r["mean_jaccard_claimed"]), fmt(r["f1_05_strict"]),
                          fmt(r["f1_05_thesis"]), fmt(r["f1_08_strict"]), fmt(r["f1_08_thesis"]),
-                         fmt(r["hidden_claimed_pct"], 1), fmt(r["recovery_mean_frames"], 1),
+                         fmt(r["hidden_claimed_pct"], 1), recovery_cell(r),
                          fmt(r["ms_median"], 1), fmt(r["ms_p99"], 1)))
     return table(headers, body, markdown)
 
@@ -183,6 +218,8 @@ def summary_table(rows, scenarios, methods, markdown=False) -> str:
 def targets_table(checks, markdown=False) -> str:
     def show(check):
         value = check["value"]
+        if check.get("detail"):
+            return check["detail"]
         if isinstance(value, str):
             return value
         return fmt(value, 3 if check["key"].startswith(("mean_jaccard", "f1")) else 1)
@@ -267,6 +304,10 @@ def write_markdown(path: Path, summary: dict) -> None:
         targets_table(summary["targets"], markdown=True),
         "",
         THESIS_REFERENCE,
+        "",
+        f"## Recovery events ({TARGET_METHOD})",
+        "",
+        recovery_events_table(rows, scenarios, TARGET_METHOD, markdown=True),
         "",
         "## Wall time per step",
         "",
