@@ -142,6 +142,8 @@ class TrackerConfig:
     scene_recovery: bool = True
     scene_points: int = 300  #: corners of the whole frame followed
     scene_min_points: int = 20
+    #: frames the whole view may be gone (instrument at the lens, smoke) before the scene is given up
+    scene_max_gap: int = 250
     scene_min_visible: float = 0.5  #: the predicted AC must be at least half inside the frame
     scene_ncc_accept: float = 0.75  #: appearance check of the predicted AC
     reinit_ransac_threshold: float = 4.0  #: homography re-initialization, px

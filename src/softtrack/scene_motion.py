@@ -59,6 +59,10 @@ class SceneMotion:
         self.prev = gray
         self.h = np.eye(3)
         self.lost = len(pts) < config.scene_min_points
+        # the last frame the scene was followed in: when the whole view goes (an instrument at the
+        # lens, dense smoke) the scene is looked for again from there, for up to scene_max_gap frames
+        self.anchor = (gray, self.points.copy(), self.ref_points.copy())
+        self.gap = 0
         self._lk = dict(winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels - 1,
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
@@ -66,32 +70,48 @@ class SceneMotion:
         c = cv2.goodFeaturesToTrack(gray, self.config.scene_points, 0.01, 8)
         return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
 
+    def _follow(self, prev: np.ndarray, gray: np.ndarray, points: np.ndarray, ref_points: np.ndarray):
+        """LK with a forward-backward check; (points, ref_points, H) or None when too few agree."""
+        cfg = self.config
+        if len(points) < cfg.scene_min_points:
+            return None
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, points.reshape(-1, 1, 2), None, **self._lk)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, nxt, None, **self._lk)
+        fb = np.linalg.norm(back.reshape(-1, 2) - points, axis=1)
+        ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < 1.5)
+        points, ref_points = nxt.reshape(-1, 2)[ok], ref_points[ok]
+        if len(points) < cfg.scene_min_points:
+            return None
+        h, inl = cv2.findHomography(ref_points, points, cv2.RANSAC, 3.0)
+        if h is None or inl.sum() < cfg.scene_min_points:
+            return None
+        return points, ref_points, h
+
     def update(self, gray: np.ndarray) -> Optional[Prediction]:
-        """Moves the scene model to ``gray``; returns the AC prediction, or None when lost."""
+        """Moves the scene model to ``gray``; returns the AC prediction, or None while the scene
+        itself cannot be followed (and for good once it has been gone for scene_max_gap frames)."""
         cfg = self.config
         if self.lost:
             return None
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, gray, self.points.reshape(-1, 1, 2), None, **self._lk)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev, nxt, None, **self._lk)
-        fb = np.linalg.norm(back.reshape(-1, 2) - self.points, axis=1)
-        ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < 1.5)
-        self.points, self.ref_points = nxt.reshape(-1, 2)[ok], self.ref_points[ok]
-        self.prev = gray
-        if len(self.points) < cfg.scene_min_points:
-            self.lost = True
+        if self.gap == 0:
+            found = self._follow(self.prev, gray, self.points, self.ref_points)
+        else:  # the view was gone: look for the scene as it was in the last frame it was seen
+            found = self._follow(self.anchor[0], gray, self.anchor[1], self.anchor[2])
+        if found is None:
+            if self.gap == 0:
+                self.anchor = (self.prev, self.points, self.ref_points)
+            self.gap += 1
+            self.lost = self.gap > cfg.scene_max_gap
             return None
-        h, inl = cv2.findHomography(self.ref_points, self.points, cv2.RANSAC, 3.0)
-        if h is None or inl.sum() < cfg.scene_min_points:
-            self.lost = True
-            return None
-        self.h = h
+        self.points, self.ref_points, self.h = found
+        self.prev, self.gap = gray, 0
         if len(self.points) < 0.5 * cfg.scene_points:  # replenish, reference positions via H^-1
             new = self._corners(gray)
             if len(new):
                 far = np.min(np.linalg.norm(new[:, None] - self.points[None], axis=2), axis=1) > 6
                 new = new[far]
                 try:
-                    ref = geometry.transform_points(np.linalg.inv(h), new).astype(np.float32)
+                    ref = geometry.transform_points(np.linalg.inv(self.h), new).astype(np.float32)
                     self.points = np.vstack([self.points, new])
                     self.ref_points = np.vstack([self.ref_points, ref])
                 except np.linalg.LinAlgError:

@@ -264,7 +264,8 @@ class Tracker:
             return False
         pred = self._scene.update(p.gray)
         if pred is None:
-            self._scene = None  # the scene itself is lost: only template matching can help now
+            if self._scene.lost:
+                self._scene = None  # the scene is gone for good: only template matching can help now
             return False
         if not pred.accepted:
             return False

@@ -11,8 +11,8 @@ from softtrack.geometry import polygon_centroid, polygon_jaccard, polygon_mask
 from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker
 
 
-def run(seq, mode, pace=0.0):
-    tr = Tracker(TrackerConfig.preset(mode))
+def run(seq, mode, pace=0.0, **overrides):
+    tr = Tracker(TrackerConfig.preset(mode, **overrides))
     results = [tr.init(seq.frames[0], seq.polygon)]
     for f in seq.frames[1:]:
         if pace:
@@ -45,9 +45,11 @@ def test_blackout_triggers_reinit_and_claims_nothing(blackout_sequence, mode):
     assert len(tr.reinit_history) >= 1
 
 
-def test_realtime_refinds_the_region_at_its_shifted_place(blackout_sequence):
+@pytest.mark.parametrize("scene_recovery", [False, True])
+def test_realtime_refinds_the_region_at_its_shifted_place(blackout_sequence, scene_recovery):
+    """By template re-initialization in the worker, or (default) by finding the scene again."""
     seq = blackout_sequence
-    tr, results = run(seq, "realtime", pace=0.03)
+    tr, results = run(seq, "realtime", pace=0.03, scene_recovery=scene_recovery)
     after = [(i, r) for i, r in enumerate(results) if i >= 30 and r.polygon is not None]
     assert after, "never re-found"
     first = after[0][0]
@@ -59,7 +61,12 @@ def test_realtime_refinds_the_region_at_its_shifted_place(blackout_sequence):
     # the jump is real: the old place would score much worse
     assert polygon_jaccard(results[24].polygon, seq.truth[first]) < jac[0] - 0.1
     assert results[-1].reinit_count >= 1
-    assert tr.reinit_history[-1].accepted and tr.reinit_history[-1].reliability >= 0.6
+    if scene_recovery:
+        assert first == 30, "the scene is found again on the first frame after the black-out"
+        assert tr.scene_recoveries >= 1
+    else:
+        assert tr.scene_recoveries == 0
+        assert tr.reinit_history[-1].accepted and tr.reinit_history[-1].reliability >= 0.6
 
 
 def test_realtime_update_never_waits_for_the_reinit(blackout_sequence):
