@@ -494,6 +494,14 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
       rectifyImage(right_gray_input, right_maps_, right_rect);
     }
 
+    // The rectified image goes out before matching: the tracker works on it while the matcher runs,
+    // so the active constraint's latency does not include stereo matching. The message is only
+    // read from here on (the cloud takes its colours from it).
+    if (want_image)
+      left_image_pub_.publish(left_rect_msg);
+    if (want_info)
+      left_info_pub_.publish(workingCameraInfo(header, size, left_projection));
+
     // ---- matching and cloud ----------------------------------------------------------------------
     if (want_points || want_disparity)
     {
@@ -554,10 +562,6 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
         disparity_pub_.publish(disparity);
       }
     }
-    if (want_image)
-      left_image_pub_.publish(left_rect_msg);
-    if (want_info)
-      left_info_pub_.publish(workingCameraInfo(header, size, left_projection));
   }
   catch (const cv::Exception& error)
   {
