@@ -1,8 +1,6 @@
 """The baseline trackers on a real endoscope frame moved by a known translation."""
 
 import json
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,10 +8,9 @@ import pytest
 
 from softtrack.cli import main
 from softtrack.evaluation import baselines, metrics
+from softtrack.synthetic import data_dir
 
-DATA = Path(os.environ.get("SOFTTRACK_DATA",
-                           Path(__file__).resolve().parents[2].parent / "shared" / "data"))
-FRAME = DATA / "surgt_stereo" / "left" / "0000.png"
+FRAME = data_dir() / "surgt_stereo" / "left" / "0000.png"
 POLYGON = np.array([[250, 200], [390, 190], [400, 320], [260, 330]], float)
 STEP = np.array([2.0, 1.0])  # px per frame, at half resolution (640x512)
 FRAMES = 6
@@ -22,8 +19,6 @@ FRAMES = 6
 @pytest.fixture(scope="module")
 def moved_sequence():
     """(frames, true polygon per frame): the real frame at half size shifted by STEP per frame."""
-    if not FRAME.exists():
-        pytest.skip(f"real data not found: {FRAME} (set SOFTTRACK_DATA)")
     image = cv2.resize(cv2.imread(str(FRAME)), (640, 512), interpolation=cv2.INTER_AREA)
     frames, truths = [], []
     for i in range(FRAMES):

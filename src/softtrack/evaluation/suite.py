@@ -295,9 +295,17 @@ def write_markdown(path: Path, summary: dict) -> None:
         " reported by each method. The average row averages the scenarios (TO/OFV % and recovery"
         " pooled over them).",
         "",
+        "Reproduce: `make suite` (this file and `suite-out/`), or `softtrack suite`;"
+        " `make suite SUITE_ARGS=\"--frames 100\"` for a shorter run.",
+        "",
         "## Summary (cf. the thesis's table 37)",
         "",
         summary_table(rows, scenarios, methods, markdown=True),
+        "",
+        "Reading the F1 columns: under the thesis rule a claimed AC with J < t costs nothing, so a"
+        " tracker that keeps claiming a polygon that has drifted off the target (the `lk` baseline"
+        " after it loses the tissue, for one) can still score F1 near 1 there; the strict columns"
+        " count such a frame as a false detection and a miss, and the targets use them.",
         "",
         "## Targets",
         "",
