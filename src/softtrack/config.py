@@ -86,6 +86,9 @@ class TrackerConfig:
     #: the AC while tracking still holds (thesis: never, 0 = off); their positions in the reference
     #: frame come from the inverse homography, so the AC does not drift.
     replenish_fraction: float = 0.9
+    #: new trackers (replenished, re-claimed, scene corners) only where HSV saturation is at least
+    #: this: instruments and specular highlights are nearly colourless and do not move with tissue
+    min_tissue_saturation: float = 0.15
     min_homography_points: int = 8
     #: trackers that leave the image are out of view, not lost: they do not count towards the
     #: failure fraction (thesis: they do, so an AC sliding out of view fails at 20 % outside)
@@ -145,7 +148,11 @@ class TrackerConfig:
     #: frames the whole view may be gone (instrument at the lens, smoke) before the scene is given up
     scene_max_gap: int = 250
     scene_min_visible: float = 0.5  #: the predicted AC must be at least half inside the frame
-    scene_ncc_accept: float = 0.75  #: appearance check of the predicted AC
+    #: appearance check of the predicted AC: blocks of this size (processed px) whose NCC with the
+    #: last good frame is at least scene_block_ncc; at least scene_min_matched of them
+    scene_block: int = 16
+    scene_block_ncc: float = 0.7
+    scene_min_matched: float = 0.5
     reinit_ransac_threshold: float = 4.0  #: homography re-initialization, px
     min_reinit_inliers: int = 12  #: homography re-initialization: inliers of the best template
     #: homography re-initialization: the new polygon's area must be within this factor of the

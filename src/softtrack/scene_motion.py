@@ -4,9 +4,10 @@ When tracking fails, the AC is usually not gone: it is under an instrument, out 
 view, or blurred by a fast camera motion, while the tissue around it is still visible. This module
 tracks corners of the whole frame from the last good frame on, so that a homography of the scene
 predicts where the AC is now (also off-screen), and checks the prediction by appearance: the last
-good frame, warped by that homography, must look like the current frame inside the predicted AC
-(normalized cross-correlation on smoothed images, robust to blur and exposure). An instrument over
-the AC fails the check; the AC coming back into view passes it within a frame or two.
+good frame, warped by that homography, must look like the current frame in at least half of the
+predicted AC's blocks (normalized cross-correlation on smoothed images, robust to blur and
+exposure). An instrument over the AC fails the check; the AC coming out from under it, or back into
+view, passes it once half of it is seen.
 
 Not in the thesis, which could only re-find the AC by matching templates (``reinit``); the thesis
 preset switches it off.
@@ -27,7 +28,7 @@ from softtrack.config import TrackerConfig
 @dataclass
 class Prediction:
     polygon: np.ndarray  #: predicted AC in the current (processed) frame
-    score: float  #: normalized cross-correlation of the predicted AC with the last good frame
+    score: float  #: fraction of the predicted AC's blocks that look as in the last good frame
     visible: float  #: fraction of the predicted AC's area inside the frame
     accepted: bool
 
@@ -49,12 +50,19 @@ def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 
 
 class SceneMotion:
-    def __init__(self, gray: np.ndarray, polygon: np.ndarray, config: TrackerConfig):
+    def __init__(self, gray: np.ndarray, polygon: np.ndarray, config: TrackerConfig,
+                 appearance=None, mask: Optional[np.ndarray] = None):
+        """Follows the scene from ``gray`` (the last good frame, AC ``polygon``). ``appearance`` =
+        (an earlier healthy frame, homography from it to ``gray``) is what the AC is compared with:
+        in the last good frame an occluder may already be over the AC."""
         self.config = config
-        self.ref_smooth = _smooth(gray)
+        if appearance is not None:
+            self.ref_smooth, self.h_appearance = _smooth(appearance[0]), appearance[1]
+        else:
+            self.ref_smooth, self.h_appearance = _smooth(gray), np.eye(3)
         self.ref_polygon = polygon.copy()
         self.size = (gray.shape[1], gray.shape[0])
-        pts = self._corners(gray)
+        pts = self._corners(gray, mask)
         self.ref_points, self.points = pts.copy(), pts.copy()
         self.prev = gray
         self.h = np.eye(3)
@@ -66,8 +74,8 @@ class SceneMotion:
         self._lk = dict(winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels - 1,
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
-    def _corners(self, gray: np.ndarray) -> np.ndarray:
-        c = cv2.goodFeaturesToTrack(gray, self.config.scene_points, 0.01, 8)
+    def _corners(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
+        c = cv2.goodFeaturesToTrack(gray, self.config.scene_points, 0.01, 8, mask=mask)
         return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
 
     def _follow(self, prev: np.ndarray, gray: np.ndarray, points: np.ndarray, ref_points: np.ndarray):
@@ -87,7 +95,7 @@ class SceneMotion:
             return None
         return points, ref_points, h
 
-    def update(self, gray: np.ndarray) -> Optional[Prediction]:
+    def update(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> Optional[Prediction]:
         """Moves the scene model to ``gray``; returns the AC prediction, or None while the scene
         itself cannot be followed (and for good once it has been gone for scene_max_gap frames)."""
         cfg = self.config
@@ -106,7 +114,7 @@ class SceneMotion:
         self.points, self.ref_points, self.h = found
         self.prev, self.gap = gray, 0
         if len(self.points) < 0.5 * cfg.scene_points:  # replenish, reference positions via H^-1
-            new = self._corners(gray)
+            new = self._corners(gray, mask)
             if len(new):
                 far = np.min(np.linalg.norm(new[:, None] - self.points[None], axis=2), axis=1) > 6
                 new = new[far]
@@ -119,6 +127,9 @@ class SceneMotion:
         return self.predict(gray)
 
     def predict(self, gray: np.ndarray) -> Prediction:
+        """The AC where the scene's motion puts it, and how much of it looks as in the last good
+        frame: the fraction of its blocks whose NCC with the warped last good frame is high. Block by
+        block, so that an AC half under an instrument still counts as half seen."""
         cfg = self.config
         poly = geometry.transform_points(self.h, self.ref_polygon)
         area = geometry.polygon_area(poly)
@@ -127,8 +138,26 @@ class SceneMotion:
         if visible < cfg.scene_min_visible or not geometry.is_plausible_quad_warp(
                 self.h, self.ref_polygon, cfg.max_area_change):
             return Prediction(poly, 0.0, visible, False)
-        warped = cv2.warpPerspective(self.ref_smooth, self.h, self.size, flags=cv2.INTER_LINEAR,
-                                     borderValue=-1.0)
+        warped = cv2.warpPerspective(self.ref_smooth, self.h @ self.h_appearance, self.size,
+                                     flags=cv2.INTER_LINEAR, borderValue=-1.0)
         mask[warped < 0] = 0
-        score = masked_ncc(_smooth(gray), warped, mask)
-        return Prediction(poly, score, visible, score >= cfg.scene_ncc_accept)
+        score = matched_block_fraction(_smooth(gray), warped, mask, cfg.scene_block, cfg.scene_block_ncc)
+        return Prediction(poly, score, visible, score >= cfg.scene_min_matched)
+
+
+def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,
+                           ncc_min: float) -> float:
+    """Fraction of the ``block`` x ``block`` tiles (mostly inside ``mask``) where ``a`` and ``b``
+    correlate at ``ncc_min`` or better; 0 when no tile is inside."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0.0
+    tried = matched = 0
+    for y in range(ys.min(), ys.max() + 1, block):
+        for x in range(xs.min(), xs.max() + 1, block):
+            m = mask[y:y + block, x:x + block]
+            if np.count_nonzero(m) < 0.6 * block * block:
+                continue
+            tried += 1
+            matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
+    return matched / tried if tried else 0.0

@@ -99,6 +99,7 @@ class _Track:
     ref_anchor: np.ndarray  #: mean of the started trackers in the reference frame
     polygon: np.ndarray  #: AC in the current frame
     reliability: float
+    h: Optional[np.ndarray] = None  #: homography reference frame -> current frame
 
 
 class Tracker:
@@ -120,6 +121,9 @@ class Tracker:
                                   self.config.lk_max_iterations, 0.01))
         self._worker: Optional[_Worker] = None
         self._scene: Optional[SceneMotion] = None
+        #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
+        #: scene-motion check compares with, from before an occluder reached the AC
+        self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
         self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: every finished re-initialization attempt, accepted or not (for benchmarks and logs)
@@ -236,19 +240,39 @@ class Tracker:
 
         for template, live in w.take_templates():
             self.buffer.offer_tracking(template, live)
-        last_good = self._track.polygon.copy() if self._track is not None else None
+        track = self._track
+        last_good = track.polygon.copy() if track is not None else None
+        last_h = track.h.copy() if track is not None and track.h is not None else None
         if self._step(p):
             self._phase = TRACKING
             self._maybe_offer_template(p, synchronous=False)
+            if track.h is not None and len(track.points) >= self.config.buffer_features_live * track.n_started:
+                self._healthy.append((p.gray, track.h, track))
             self._prev = p
             return self._result(t0, claim=True)
         self._phase = REINIT
         self._track = None
         if self.config.scene_recovery and last_good is not None:
-            self._scene = SceneMotion(self._prev.gray, last_good, self.config)
+            self._scene = SceneMotion(self._prev.gray, last_good, self.config,
+                                      appearance=self._clean_appearance(track, last_h),
+                                      mask=tissue_mask(self._prev.color, self.config))
+        self._healthy.clear()
         self._submit_reinit(p)
         self._prev = p
         return self._result(t0, claim=False)
+
+    def _clean_appearance(self, track, last_h):
+        """The oldest healthy frame of the failed track (up to a second back) and the homography
+        from it to the last good frame; None when there is none."""
+        if last_h is None:
+            return None
+        for gray, h_ref_to_clean, owner in self._healthy:
+            if owner is track:
+                try:
+                    return gray, last_h @ np.linalg.inv(h_ref_to_clean)
+                except np.linalg.LinAlgError:
+                    return None
+        return None
 
     def _resume(self, p: Processed, t0: float) -> TrackResult:
         """Back to tracking on this frame after a re-initialization or a scene recovery."""
@@ -262,14 +286,15 @@ class Tracker:
         """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
         if self._scene is None:
             return False
-        pred = self._scene.update(p.gray)
+        pred = self._scene.update(p.gray, tissue_mask(p.color, self.config))
         if pred is None:
             if self._scene.lost:
                 self._scene = None  # the scene is gone for good: only template matching can help now
             return False
         if not pred.accepted:
             return False
-        pts = corner_points(p.gray, geometry.polygon_mask(pred.polygon, p.gray.shape), self.config.max_trackers)
+        mask = geometry.polygon_mask(pred.polygon, p.gray.shape) & tissue_mask(p.color, self.config)
+        pts = corner_points(p.gray, mask, self.config.max_trackers)
         if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
             return False
         self._start_track(pts, pred.polygon, pred.score)
@@ -329,7 +354,7 @@ class Tracker:
         delta = cfg.delta_area_factor * np.sqrt(area) + cfg.delta_frame_factor * np.hypot(w, hgt)
         if np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta:
             return False
-        tr.polygon = polygon
+        tr.polygon, tr.h = polygon, h
         self._last_area = area
         if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
             self._replenish(p, h)
@@ -401,6 +426,13 @@ class Tracker:
             frame=self._frame,
             reinit_count=self._reinit_count,
         )
+
+
+def tissue_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
+    """255 where a pixel is saturated enough to be tissue: instruments (metal, black plastic) and
+    specular highlights are nearly colourless, and trackers there do not move with the tissue."""
+    sat = cv2.cvtColor(color, cv2.COLOR_BGR2HSV)[:, :, 1]
+    return np.where(sat >= config.min_tissue_saturation * 255, 255, 0).astype(np.uint8)
 
 
 def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
