@@ -215,6 +215,24 @@ def test_recovery_through_evaluate_uses_image_fraction(tmp_path, capsys):
     assert result["recovery"]["mean_frames"] == 2 and result["recovery"]["not_recovered"] == 0
 
 
+def test_recovery_uses_the_gts_visible_fraction_when_it_has_one(tmp_path, capsys):
+    # an instrument slides off the AC: labelled PO from the first uncovered pixel (frame 2), but
+    # half visible only from frame 4; the tracker has it from frame 5: recovery = 1 frame, not 3
+    vis = {0: "SAV", 1: "TO", 2: "PO", 3: "PO", 4: "PO", 5: "PO", 6: "SAV"}
+    fraction = {0: 1.0, 1: 0.0, 2: 0.05, 3: 0.3, 4: 0.55, 5: 0.8, 6: 1.0}
+    gt = write_jsonl(tmp_path / "gt.jsonl", [
+        dict(gt_line(i, SQUARE if v != "TO" else None, v), visible_fraction=fraction[i])
+        for i, v in vis.items()])
+    out = write_jsonl(tmp_path / "out.jsonl", [
+        out_line(i, SQUARE if i in (0, 5, 6) else None) for i in vis])
+    result = run_json(capsys, out, gt)
+    assert result["recovery"]["events"] == [
+        {"visible_again": 4, "recovered_at": 5, "frames": 1, "window": None}]
+    bad = write_jsonl(tmp_path / "bad.jsonl", [dict(gt_line(0, SQUARE, "SAV"), visible_fraction=1.5)])
+    assert main(["evaluate", str(out), "--gt", str(bad), "--image-size", IMAGE]) == 2
+    assert "visible_fraction" in capsys.readouterr().err
+
+
 def test_tracking_phase_runs_and_effective_ones(tmp_path, capsys):
     phases = ["init", "tracking", "tracking", "reinit", "tracking", "tracking", "tracking",
               "tracking", "reinit", "tracking"]

@@ -36,9 +36,14 @@ def frame_table(out: Dict[int, OutFrame], gt: Dict[int, GtFrame],
         value = None
         if truth.present and claimed:
             value = metrics.jaccard(output.polygon, truth.polygon, image_size)
-        half_visible = truth.present and (
-            image_size is None
-            or metrics.inside_fraction(truth.polygon, image_size) >= metrics.HALF_VISIBLE_FRACTION)
+        # at least half visible: by the GT's own visible fraction when it has one (an AC under an
+        # instrument is labelled PO from the first uncovered pixel on), else by the image bounds
+        if truth.visible_fraction is not None:
+            half_visible = truth.present and truth.visible_fraction >= metrics.HALF_VISIBLE_FRACTION
+        else:
+            half_visible = truth.present and (
+                image_size is None
+                or metrics.inside_fraction(truth.polygon, image_size) >= metrics.HALF_VISIBLE_FRACTION)
         rows.append({"frame": frame, "visibility": truth.visibility, "present": truth.present,
                      "claimed": claimed, "jaccard": value, "half_visible": half_visible,
                      "has_out": output is not None})

@@ -69,6 +69,9 @@ class GtFrame:
     frame: int
     polygon: Optional[np.ndarray]
     visibility: str
+    #: optional: the fraction of the AC's area that is visible (not occluded, inside the image), as
+    #: softtrack's simulator writes it; without it "half visible" falls back to the image bounds
+    visible_fraction: Optional[float] = None
 
     @property
     def present(self) -> bool:
@@ -192,7 +195,13 @@ def load_gt(path) -> Dict[int, GtFrame]:
             raise UserError(f"{where}: GT polygon has {len(polygon)} point(s); at least 3 needed")
         if visibility in PRESENT_VISIBILITIES and polygon is None:
             raise UserError(f"{where}: visibility {visibility} needs a polygon (it is null)")
-        frames[obj["frame"]] = GtFrame(frame=obj["frame"], polygon=polygon, visibility=visibility)
+        fraction = obj.get("visible_fraction")
+        if fraction is not None and (not isinstance(fraction, (int, float)) or isinstance(fraction, bool)
+                                     or not 0.0 <= fraction <= 1.0):
+            raise UserError(f"{where}: 'visible_fraction' must be a number in [0, 1], "
+                            f"not {json.dumps(fraction)[:20]}")
+        frames[obj["frame"]] = GtFrame(frame=obj["frame"], polygon=polygon, visibility=visibility,
+                                       visible_fraction=None if fraction is None else float(fraction))
     return frames
 
 

@@ -6,7 +6,7 @@ Layout of ``DIR`` (units and conventions are in docs/simulator.md):
     depth/000000.png ...   left-view depth, uint16, 1 unit = 0.01 mm (0 = none)
     left.yaml, right.yaml  ROS camera_calibration_parsers calibration
     polygon.json           the AC at frame 0, the tracker's input format
-    gt.jsonl               per frame: {"frame", "polygon", "visibility"}
+    gt.jsonl               per frame: {"frame", "polygon", "visibility", "visible_fraction"}
     ac_points.jsonl        per frame: AC boundary and interior points, left optical frame, metres
     frames.jsonl           per frame: time, camera pose, tool tip, effects, visible fractions
     scene.json             scenario, seed, intrinsics, baseline, frame rate, file formats
@@ -119,7 +119,8 @@ class SceneWriter:
         if i == 0:
             self._write_json("polygon.json", {"polygon": _round(r.polygon_projected, 3)})
         polygon = None if r.polygon is None else _round(r.polygon, 3)
-        self.gt.write(json.dumps({"frame": i, "polygon": polygon, "visibility": r.visibility}) + "\n")
+        self.gt.write(json.dumps({"frame": i, "polygon": polygon, "visibility": r.visibility,
+                                  "visible_fraction": round(float(r.visible_fraction), 4)}) + "\n")
         self.points.write(json.dumps({
             "frame": i, "boundary": _round(r.ac_boundary_cam_mm / 1000.0, 7),
             "interior": _round(r.ac_interior_cam_mm / 1000.0, 7)}) + "\n")
