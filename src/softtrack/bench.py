@@ -26,7 +26,9 @@ def register(sub) -> None:
     p.add_argument("--every", type=int, default=60, help="a black-out every this many frames")
     p.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT of the input frames")
     p.add_argument("--fps", type=float, default=25.0, help="input rate; 0 = as fast as possible")
-    p.add_argument("--modes", default="realtime,thesis")
+    p.add_argument("--modes", default="realtime,templates,thesis",
+                   help="realtime, templates (realtime with scene recovery off: every recovery is a "
+                        "template re-initialization in the worker), thesis")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.set_defaults(func=run)
 
@@ -54,13 +56,18 @@ def stats(values) -> dict:
             "p99": round(float(np.percentile(v, 99)), 2), "max": round(float(v.max()), 2)}
 
 
-def run_mode(frames, polygon, mode: str, fps: float) -> dict:
+MODES = {"realtime": ("realtime", {}), "templates": ("realtime", {"scene_recovery": False}),
+         "thesis": ("thesis", {})}
+
+
+def run_mode(frames, polygon, mode: str, fps: float, dark=None) -> dict:
     from softtrack.config import TrackerConfig
     from softtrack.tracker import Tracker
 
-    tracker = Tracker(TrackerConfig.preset(mode))
+    preset, overrides = MODES[mode]
+    tracker = Tracker(TrackerConfig.preset(preset, **overrides))
     period = 1.0 / fps if fps > 0 else 0.0
-    tracking, reinit, all_ms = [], [], []
+    tracking, reinit, all_ms, claimed = [], [], [], [True]
     tracker.init(frames[0], polygon)
     start = time.perf_counter()
     n_reinit_start = 0
@@ -73,8 +80,19 @@ def run_mode(frames, polygon, mode: str, fps: float) -> dict:
         r = tracker.update(frame)
         ran_reinit = mode == "thesis" and len(tracker.reinit_history) > before
         all_ms.append(r.ms)
+        claimed.append(r.polygon is not None)
         (reinit if r.phase == "reinit" or ran_reinit else tracking).append(r.ms)
     tracker.close()
+    # frames from the first frame after a black-out to the AC claimed again
+    lags = []
+    if dark is not None:
+        for i in range(1, len(frames)):
+            if dark[i - 1] and not dark[i]:
+                j = i
+                while j < len(frames) and not claimed[j] and not dark[j]:
+                    j += 1
+                if j < len(frames) and claimed[j]:
+                    lags.append(j - i)
     history = tracker.reinit_history
     accepted = [o.ms for o in history if o.accepted]
     return {
@@ -86,6 +104,8 @@ def run_mode(frames, polygon, mode: str, fps: float) -> dict:
         "reinit_accepted": len(accepted),
         "accepted_reinit_duration_ms": stats(accepted),
         "all_reinit_duration_ms": stats([o.ms for o in history]),
+        "scene_recoveries": tracker.scene_recoveries,
+        "frames_to_reclaim_after_blackout": stats(lags),
     }
 
 
@@ -98,14 +118,14 @@ def run(args) -> int:
     except ValueError:
         raise UserError(f"--size must be WIDTHxHEIGHT, not {args.size!r}") from None
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    bad = [m for m in modes if m not in ("realtime", "thesis")]
+    bad = [m for m in modes if m not in MODES]
     if bad or args.frames < 10 or args.every < 5:
-        raise UserError("--modes takes realtime,thesis; --frames >= 10; --every >= 5")
+        raise UserError(f"--modes takes {','.join(MODES)}; --frames >= 10; --every >= 5")
     seq = iter_blackout_sequence(args.frames, (w, h), every=args.every)
     out = {"machine": machine(), "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, "
                                           f"black-out every {args.every}", "modes": []}
     for mode in modes:
-        out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps))
+        out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps, seq.blackout))
     if args.json:
         print(json.dumps(out))
         return 0
@@ -120,6 +140,8 @@ def run(args) -> int:
             fmt = lambda v: "-" if v is None else f"{v:.1f}"
             print(f"{m['mode']:9} {label:22} {s['n']:>5} {fmt(s['median']):>10} {fmt(s['p99']):>9} "
                   f"{fmt(s['max']):>9}")
+        lag = m["frames_to_reclaim_after_blackout"]
         print(f"{m['mode']:9} re-initializations: {m['reinit_accepted']} accepted of "
-              f"{m['reinit_attempts']} attempts")
+              f"{m['reinit_attempts']} attempts; scene recoveries: {m['scene_recoveries']}; frames to "
+              f"re-claim after a black-out: median {lag['median']}, max {lag['max']} ({lag['n']} black-outs)")
     return 0

@@ -30,6 +30,8 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "lk_fb_threshold": 0.0,
     "ransac_threshold": 25.0,
     "replenish_fraction": 0.0,
+    "lk_window": 31,
+    "max_trackers": 10000,
     "scene_recovery": False,
     "exits_are_not_losses": False,
 }
@@ -67,14 +69,16 @@ class TrackerConfig:
     kaze_octaves: int = 3
     kaze_octave_layers: int = 3
     akaze_threshold: float = 1e-4  # not in the thesis: AKAZE's counterpart of the KAZE threshold
-    #: at most this many trackers are started (strongest first); not in the thesis, bounds LK time.
-    max_trackers: int = 300
+    #: at most this many trackers are started (strongest first); bounds LK time (thesis: no bound).
+    max_trackers: int = 150
     #: features kept per template and per frame for matching (strongest first); bounds matching time.
     max_template_features: int = 400
     max_frame_features: int = 3000
 
     # --- 3. Lucas-Kanade and homography -------------------------------------------------------
-    lk_window: int = 31  #: LK window (lk_window x lk_window)
+    #: LK window, lk_window x lk_window (thesis: 31; 21 follows local deformation as well or better
+    #: on the simulator's scenes and costs half as much)
+    lk_window: int = 21
     lk_levels: int = 4  #: pyramid levels (OpenCV maxLevel = levels - 1)
     lk_max_iterations: int = 30
     #: forward-backward error (px) above which a tracker dies (thesis: none, 0 = off).

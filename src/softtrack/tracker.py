@@ -119,6 +119,9 @@ class Tracker:
                         maxLevel=self.config.lk_levels - 1,
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
                                   self.config.lk_max_iterations, 0.01))
+        self._lk_back = dict(winSize=(self.config.lk_window, self.config.lk_window),
+                             maxLevel=min(1, self.config.lk_levels - 1), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
         self._worker: Optional[_Worker] = None
         self._scene: Optional[SceneMotion] = None
         #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
@@ -322,7 +325,10 @@ class Tracker:
         nxt, status, _ = cv2.calcOpticalFlowPyrLK(self._prev.gray, p.gray, prev_pts, None, **self._lk)
         alive = status.reshape(-1) == 1
         if cfg.lk_fb_threshold > 0 and alive.any():
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(p.gray, self._prev.gray, nxt, None, **self._lk)
+            # the backward pass starts where the point was: it only has to confirm, not to search,
+            # so a shallow pyramid does (a third of the forward pass's cost)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(p.gray, self._prev.gray, nxt, prev_pts.copy(),
+                                                    **self._lk_back)
             fb = np.linalg.norm(back.reshape(-1, 2) - prev_pts.reshape(-1, 2), axis=1)
             alive &= (st2.reshape(-1) == 1) & (fb < cfg.lk_fb_threshold)
         nxt = nxt.reshape(-1, 2)

@@ -63,10 +63,11 @@ def test_presets_carry_the_thesis_values():
     realtime = TrackerConfig.preset("realtime")
     assert realtime.mode == "realtime" and realtime.ransac_threshold != 25.0
     # the thesis's shared parameters are the same in both
-    for key in ("scale", "clahe_clip_limit", "gamma", "lk_window", "lk_levels", "min_live_fraction",
+    for key in ("scale", "clahe_clip_limit", "gamma", "lk_levels", "min_live_fraction",
                 "chan_vese_lambda1", "chan_vese_lambda2", "reliability_accept", "reliability_green"):
         assert getattr(thesis, key) == getattr(realtime, key)
-    assert (realtime.scale, realtime.lk_window, realtime.lk_levels) == (0.5, 31, 4)
+    assert (thesis.scale, thesis.lk_window, thesis.lk_levels) == (0.5, 31, 4)
+    assert realtime.lk_window == 21
 
 
 def test_config_from_ros_style_mapping():

@@ -135,7 +135,7 @@ def test_bench_prints_median_and_p99(tmp_path):
     figures = json.loads(proc.stdout)
     assert "cores" in figures["machine"]
     modes = {m["mode"]: m for m in figures["modes"]}
-    assert set(modes) == {"realtime", "thesis"}
+    assert set(modes) == {"realtime", "templates", "thesis"}
     for m in modes.values():
         assert m["all_frames_ms"]["n"] == 29 and m["all_frames_ms"]["p99"] >= m["all_frames_ms"]["median"] > 0
         assert m["reinit_attempts"] >= 1
