@@ -26,6 +26,9 @@
   <arg name="tool_frames" default="[psm1_tool_tip, psm2_tool_tip]"/>
   <arg name="warn_distance" default="0.015"/>
   <arg name="stop_distance" default="0.006"/>
+  <arg name="tool_distance" default="true"/>
+  <!-- OpenCV threads of the stereo matcher's process (0 = OpenCV's default: one per core) -->
+  <arg name="opencv_threads" default="0"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
   <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
@@ -38,6 +41,7 @@
           args="load softtrack/DenseCloudNodelet softtrack_manager">
       <param name="rectified" value="$(arg rectified)"/>
       <param name="downsampling_factor" value="$(arg downsampling_factor)"/>
+      <param name="opencv_threads" value="$(arg opencv_threads)"/>
     </node>
     <node pkg="nodelet" type="nodelet" name="constraint_cloud" output="screen" respawn="$(arg respawn)"
           args="load softtrack/ConstraintCloudNodelet softtrack_manager">
@@ -57,7 +61,7 @@
   </node>
 
   <node pkg="softtrack" type="tool_distance_node" name="softtrack_tool_distance" output="screen"
-        respawn="$(arg respawn)">
+        respawn="$(arg respawn)" if="$(arg tool_distance)">
     <rosparam param="tool_frames" subst_value="true">$(arg tool_frames)</rosparam>
     <param name="warn_distance" value="$(arg warn_distance)"/>
     <param name="stop_distance" value="$(arg stop_distance)"/>

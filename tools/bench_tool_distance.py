@@ -32,6 +32,12 @@ def main(n_points=50000, runs=200):
     print(f"machine: {machine()}")
     print(f"k-d tree build, {n_points} points (once per cloud): {f(build)}")
     print(f"per-tip update (query, instrument excluded), {runs} tips: {f(query)}")
+    thin = []
+    for _ in range(runs // 10):
+        t = time.perf_counter()
+        ConstraintIndex(pts, 8000)
+        thin.append((time.perf_counter() - t) * 1e3)
+    print(f"k-d tree build, {n_points} points thinned to 8000 (the node's default ~max_points): {f(thin)}")
 
 
 if __name__ == "__main__":

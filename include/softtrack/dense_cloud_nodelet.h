@@ -2,6 +2,9 @@
 #pragma once
 
 #include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <thread>
 #include <condition_variable>
 #include <map>
 #include <memory>
@@ -71,6 +74,7 @@ private:
   int queue_size_ = 5;
   int sync_queue_size_ = 10;
   double sync_check_period_ = 5.0;
+  int matching_nice_ = 10;
 
   // ROS interfaces.
   std::shared_ptr<image_transport::ImageTransport> image_transport_;
@@ -98,6 +102,26 @@ private:
   StereoSet pending_;
   bool shutting_down_ = false;
   std::thread worker_;
+
+  // Second stage: stereo matching of the newest rectified pair (a newer one replaces it: "busy").
+  // The first stage (checks, rectification, the rectified image out) runs for every pair, so the
+  // tracker gets every frame however slow matching is.
+  struct MatchJob
+  {
+    std_msgs::Header header;
+    sensor_msgs::ImagePtr left_rect_msg;  // published already; read only from here on
+    cv::Mat left_rect, right_rect;        // left_rect shares left_rect_msg's buffer
+    ColorOrder left_order;
+    StereoGeometry geometry;
+    bool want_points = false, want_disparity = false;
+    std::chrono::steady_clock::time_point start;
+  };
+  void matchingLoop();
+  void matchAndPublish(MatchJob& job);
+  std::mutex match_mutex_;
+  std::condition_variable match_ready_;
+  std::unique_ptr<MatchJob> match_pending_;
+  std::thread match_worker_;
 
   // Matching state, used by the worker thread only (OpenCV matchers are not thread-safe).
   std::mutex config_mutex_;

@@ -2,6 +2,10 @@
 // left optical frame, plus the rectified left image at the cloud's resolution. See docs/dense_cloud.md.
 #include "softtrack/dense_cloud_nodelet.h"
 
+#include <sys/resource.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -120,6 +124,12 @@ void DenseCloudNodelet::onInit()
   private_nh.param("queue_size", queue_size_, 5);
   private_nh.param("sync_queue_size", sync_queue_size_, 10);
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
+  private_nh.param("matching_nice", matching_nice_, 10);
+  // OpenCV's thread pool is per process (the whole nodelet manager); 0 keeps OpenCV's default.
+  int opencv_threads = 0;
+  private_nh.param("opencv_threads", opencv_threads, 0);
+  if (opencv_threads > 0)
+    cv::setNumThreads(opencv_threads);
   queue_size_ = std::max(1, queue_size_);
   sync_queue_size_ = std::max(1, sync_queue_size_);
   sync_check_period_ = std::max(0.1, sync_check_period_);
@@ -183,6 +193,7 @@ void DenseCloudNodelet::onInit()
   }
 
   worker_ = std::thread(&DenseCloudNodelet::processingLoop, this);
+  match_worker_ = std::thread(&DenseCloudNodelet::matchingLoop, this);
   sync_timer_ = nh.createWallTimer(ros::WallDuration(sync_check_period_),
                                    &DenseCloudNodelet::checkSynchronization, this);
   diagnostic_timer_ = nh.createWallTimer(
@@ -274,8 +285,14 @@ DenseCloudNodelet::~DenseCloudNodelet()
     shutting_down_ = true;
   }
   pending_ready_.notify_all();
+  {
+    std::lock_guard<std::mutex> lock(match_mutex_);
+  }
+  match_ready_.notify_all();
   if (worker_.joinable())
     worker_.join();
+  if (match_worker_.joinable())
+    match_worker_.join();
 }
 
 void DenseCloudNodelet::stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
@@ -437,21 +454,18 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const bool want_info = left_info_pub_.getNumSubscribers() > 0;
 
   int factor;
+  MatcherSettings settings;  // the matcher itself belongs to the matching thread
   {
     std::lock_guard<std::mutex> lock(config_mutex_);
     factor = downsampling_factor_;
-    if (matcher_dirty_ || !matcher_)
-    {
-      matcher_.reset(new DisparityMatcher(matcher_settings_));
-      matcher_dirty_ = false;
-    }
+    settings = matcher_settings_;
   }
   const cv::Size size = downsampledSize(full_size, factor);
-  if (size.width < 2 * matcher_->settings().num_disparities || size.height < matcher_->settings().block_size)
+  if (size.width < 2 * settings.num_disparities || size.height < settings.block_size)
   {
     std::ostringstream detail;
     detail << "working image " << size.width << "x" << size.height << " is too small for "
-           << matcher_->settings().num_disparities << " disparities (lower downsampling_factor)";
+           << settings.num_disparities << " disparities (lower downsampling_factor)";
     drop("image too small", detail.str());
     return;
   }
@@ -462,7 +476,6 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const cv::Matx34d right_projection = downsampleProjection(model.right().projectionMatrix(), factor);
   const StereoGeometry geometry = geometryFromProjections(left_projection, right_projection);
 
-  double match_ms = 0.0;
   try
   {
     // ---- rectified left (colour, published) and right (grey) at the working resolution --------
@@ -502,6 +515,93 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     if (want_info)
       left_info_pub_.publish(workingCameraInfo(header, size, left_projection));
 
+    if (want_points || want_disparity)
+    {
+      std::unique_ptr<MatchJob> job(new MatchJob);
+      job->header = header;
+      job->left_rect_msg = left_rect_msg;
+      job->left_rect = left_rect;
+      job->right_rect = right_rect;
+      job->left_order = left_order;
+      job->geometry = geometry;
+      job->want_points = want_points;
+      job->want_disparity = want_disparity;
+      job->start = start;
+      bool replaced = false;
+      {
+        std::lock_guard<std::mutex> lock(match_mutex_);
+        replaced = static_cast<bool>(match_pending_);
+        match_pending_ = std::move(job);
+      }
+      match_ready_.notify_one();
+      if (replaced)
+        drop("busy", "matching is slower than the input: a newer pair replaced one not yet matched "
+                     "(its rectified image was published)");
+    }
+  }
+  catch (const cv::Exception& error)
+  {
+    drop("processing error", error.what());
+    return;
+  }
+
+  if (!(want_points || want_disparity))  // nothing to match: the pair is done here
+  {
+    const double ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+    std::lock_guard<std::mutex> lock(stats_mutex_);
+    ++processed_pairs_;
+    processing_ms_sum_ += ms;
+  }
+}
+
+void DenseCloudNodelet::matchingLoop()
+{
+  // Matching is the biggest consumer of CPU in the pipeline, and the least urgent: the tracker
+  // (which only needs the rectified image) must not queue behind it on a 2-core machine. Linux
+  // lets a thread lower its own priority; ~matching_nice (default 10) sets by how much.
+  if (matching_nice_ > 0 && setpriority(PRIO_PROCESS, static_cast<id_t>(syscall(SYS_gettid)), matching_nice_) != 0)
+    NODELET_WARN("dense cloud: could not lower the matching thread's priority");
+  while (true)
+  {
+    std::unique_ptr<MatchJob> job;
+    {
+      std::unique_lock<std::mutex> lock(match_mutex_);
+      match_ready_.wait(lock, [this] {
+        std::lock_guard<std::mutex> down(pending_mutex_);
+        return shutting_down_ || static_cast<bool>(match_pending_);
+      });
+      {
+        std::lock_guard<std::mutex> down(pending_mutex_);
+        if (shutting_down_)
+          return;
+      }
+      job = std::move(match_pending_);
+    }
+    matchAndPublish(*job);
+  }
+}
+
+void DenseCloudNodelet::matchAndPublish(MatchJob& job)
+{
+  const std_msgs::Header& header = job.header;
+  const cv::Mat& left_rect = job.left_rect;
+  const cv::Mat& right_rect = job.right_rect;
+  const ColorOrder left_order = job.left_order;
+  const StereoGeometry& geometry = job.geometry;
+  const bool want_points = job.want_points, want_disparity = job.want_disparity;
+  const cv::Size size = left_rect.size();
+  double match_ms = 0.0;
+  {
+    std::lock_guard<std::mutex> lock(config_mutex_);
+    if (matcher_dirty_ || !matcher_)
+    {
+      matcher_.reset(new DisparityMatcher(matcher_settings_));
+      matcher_dirty_ = false;
+    }
+  }
+  try
+  {
     // ---- matching and cloud ----------------------------------------------------------------------
     if (want_points || want_disparity)
     {
@@ -568,9 +668,8 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     drop("processing error", error.what());
     return;
   }
-
   const double ms =
-      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - job.start).count();
   std::lock_guard<std::mutex> lock(stats_mutex_);
   ++processed_pairs_;
   processing_ms_sum_ += ms;

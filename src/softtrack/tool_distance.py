@@ -50,11 +50,20 @@ def outside_instrument(points: np.ndarray, tip: np.ndarray, shaft_dir: Optional[
 
 
 class ConstraintIndex:
-    """A k-d tree over one set of constraint points (built once per cloud, queried per tip)."""
+    """A k-d tree over one set of constraint points (built once per cloud, queried per tip).
 
-    def __init__(self, points: np.ndarray):
+    ``max_points`` bounds the build cost: a denser cloud is thinned to every k-th point. The dense
+    cloud's points are a fraction of a millimetre apart, so thinning a 40 000-point AC to 8 000
+    moves the closest point by well under a millimetre, far below the WARN/STOP thresholds.
+    """
+
+    def __init__(self, points: np.ndarray, max_points: int = 0):
         self.points = np.asarray(points, np.float64).reshape(-1, 3)
         self.points = self.points[np.all(np.isfinite(self.points), axis=1)]
+        self.thinned_from = len(self.points)
+        if max_points and len(self.points) > max_points:
+            step = int(np.ceil(len(self.points) / max_points))
+            self.points = self.points[::step]
         # sliding-midpoint tree: ~3x faster to build than the balanced default, queries as fast
         self.tree = cKDTree(self.points, leafsize=24, balanced_tree=False, compact_nodes=False) \
             if len(self.points) else None

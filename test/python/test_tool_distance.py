@@ -69,3 +69,15 @@ def test_fifty_thousand_points_query_is_a_tree_query():
         d, q = idx.closest(tip)
         brute = np.min(np.linalg.norm(idx.points - tip, axis=1))
         assert d == pytest.approx(brute)
+
+
+def test_thinning_bounds_the_tree_and_keeps_the_distance():
+    pts = plane(300)  # 90 000 points, 0.067 mm apart
+    full = ConstraintIndex(pts)
+    thin = ConstraintIndex(pts, max_points=8000)
+    assert len(thin) <= 8000 and thin.thinned_from == 90000
+    tip = np.array([0.0013, -0.0027, 0.07])
+    d_full, _ = full.closest(tip)
+    d_thin, _ = thin.closest(tip)
+    assert d_full == pytest.approx(0.010, abs=1e-5)
+    assert abs(d_thin - d_full) < 0.0005  # thinning costs well under a millimetre

@@ -113,7 +113,7 @@ def run(args) -> int:
                   f"initial_polygon:={scene / 'polygon.json'}", "rectified:=true",
                   f"rviz:={'true' if want_rviz else 'false'}", f"camera_frame:={camera_frame}",
                   f"bag_rate:={args.rate}", "bag_args:=--delay 8", "respawn:=false",
-                  "rviz_args:=--opengl 210"]
+                  "rviz_args:=--opengl 210"] + list(args.launch_args)
         log(f"roslaunch on {env['ROS_MASTER_URI']}" + (f", DISPLAY={env.get('DISPLAY')}" if want_rviz else ""))
         procs.start(launch, env=env, stdout=open(out / "roslaunch.log", "w"), stderr=subprocess.STDOUT)
         if want_rviz:
@@ -160,7 +160,12 @@ def record(out: Path, gt, env, want_rviz: bool, args):
                                           25.0, (img.shape[1], img.shape[0]))
         writer["w"].write(img)
 
-    rospy.Subscriber("/jhu_daVinci/left/image_raw", Image, on_image, queue_size=50, buff_size=2 ** 26,
+    # arrival time of each frame: its left camera_info, which the bag publishes with the image (same
+    # stamp, next in the bag); subscribing to the 2.7 MB images themselves would load the machine
+    # the benchmark measures
+    from sensor_msgs.msg import CameraInfo
+
+    rospy.Subscriber("/jhu_daVinci/left/camera_info", CameraInfo, on_image, queue_size=50,
                      tcp_nodelay=True)
     rospy.Subscriber("/softtrack/constraint", ActiveConstraint, on_constraint, queue_size=200,
                      tcp_nodelay=True)
@@ -229,7 +234,12 @@ def print_latency(figures) -> None:
         print("no ActiveConstraint matched an input image")
         return
     lat = np.array(lat)
-    print(f"end-to-end latency, raw left image -> ActiveConstraint (wall clock): "
+    proc = np.array([m.processing_ms for _, m in figures["answers"].values()])
+    print(f"latency p50/p90/p95/p99: {np.percentile(lat, 50):.1f} / {np.percentile(lat, 90):.1f} / "
+          f"{np.percentile(lat, 95):.1f} / {np.percentile(lat, 99):.1f} ms; the tracker's own time per "
+          f"frame: median {np.median(proc):.1f} ms, p99 {np.percentile(proc, 99):.1f} ms")
+    print(f"end-to-end latency, left image (its camera_info) published -> ActiveConstraint received "
+          f"(wall clock): "
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
     print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
@@ -244,7 +254,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(REPO / "demo"))
     ap.add_argument("--rate", type=float, default=None, help="bag rate (demo: 0.5, bench: 1.0)")
     ap.add_argument("--timeout", type=float, default=900.0)
-    args = ap.parse_args(argv)
+    ap.add_argument("launch_args", nargs="*", help="more dvrk.launch arguments, e.g. tool_distance:=false")
+    args = ap.parse_intermixed_args(argv)
     if args.rate is None:
         args.rate = 0.5 if args.command == "demo" else 1.0
     return run(args)

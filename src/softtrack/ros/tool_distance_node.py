@@ -9,7 +9,8 @@ constraint points arrive and whenever tf moves a tip (polled at ``~rate``), and
 Parameters: ``~tool_frames`` (list; default the dVRK's PSM1/PSM2 tool tips as in softtrack's
 simulator bags), ``~warn_distance`` and ``~stop_distance`` (m), ``~max_age`` (s: an older
 constraint is UNKNOWN), ``~instrument_radius``/``~instrument_length`` (m: the instrument's own points
-around its shaft, along the tip frame's -z axis, are left out), ``~rate`` (Hz).
+around its shaft, along the tip frame's -z axis, are left out), ``~max_points`` (a denser constraint
+cloud is thinned to this many points before the k-d tree is built), ``~rate`` (Hz).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ class ToolDistanceNode:
         self.max_age = float(rospy.get_param("~max_age", 0.5))
         self.radius = float(rospy.get_param("~instrument_radius", 0.0045))
         self.length = float(rospy.get_param("~instrument_length", 0.2))
+        self.max_points = int(rospy.get_param("~max_points", 8000))
         if not 0 < self.stop <= self.warn:
             raise ValueError("need 0 < stop_distance <= warn_distance")
         self.lock = threading.Lock()
@@ -92,7 +94,7 @@ class ToolDistanceNode:
             rospy.logerr_throttle(5.0, "tool distance: constraint points skipped: %s", exc)
             return
         t0 = time.perf_counter()
-        index = ConstraintIndex(xyz)
+        index = ConstraintIndex(xyz, self.max_points)
         with self.lock:
             self.index = index
             self.cloud_frame = strip_frame_id(msg.header.frame_id)

@@ -392,6 +392,12 @@ class TrackerNode:
 
 def main():
     rospy.init_node("softtrack")
+    import cv2
+
+    # One OpenCV thread: on a loaded 2-core machine, OpenCV's parallel loops wait for their slowest
+    # chunk, so a descheduled helper thread stalls the whole frame (tails of 50-80 ms seen); the
+    # tracker's own background worker already gives it a second core.
+    cv2.setNumThreads(int(rospy.get_param("~opencv_threads", 1)))
     try:
         TrackerNode()
     except ValueError as exc:  # a bad tracker parameter: one clear line, not a traceback
