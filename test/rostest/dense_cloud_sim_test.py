@@ -20,6 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tools"))
 from eval_dense_cloud import block_mean_depth, evaluate_frame  # noqa: E402
+from softtrack.sim.bag import camera_info_msg  # noqa: E402
 
 NS = "/jhu_daVinci/"
 FRAMES = (0, 5, 11)  # of a 12-frame exp1: start, mid-pan, zoomed
@@ -28,15 +29,7 @@ NUM_DISPARITIES = 48  # the nodelet's default (cfg/DenseCloud.cfg)
 
 
 def camera_info(rig, right, stamp, frame_id):
-    info = CameraInfo()
-    info.header.stamp, info.header.frame_id = stamp, frame_id
-    info.width, info.height = rig.width, rig.height
-    info.distortion_model = "plumb_bob"
-    info.D = [0.0] * 5
-    info.K = [float(v) for v in rig.K.ravel()]
-    info.R = [float(v) for v in np.eye(3).ravel()]
-    info.P = [float(v) for v in rig.projection(right).ravel()]
-    return info
+    return camera_info_msg(rig, right, frame_id, stamp)
 
 
 def image(bgr, stamp, frame_id):

@@ -22,23 +22,12 @@ class BagWriter:
 
     def __init__(self, path: str, rig: StereoRig):
         import rosbag
-        from sensor_msgs.msg import CameraInfo
 
         from .output import IMAGE_FRAME_IDS
         self.rig = rig
         self.bag = rosbag.Bag(path, "w")
         self.frame_ids = IMAGE_FRAME_IDS
-        self.infos = []
-        for right in (False, True):
-            info = CameraInfo()
-            info.header.frame_id = IMAGE_FRAME_IDS[int(right)]
-            info.width, info.height = rig.width, rig.height
-            info.distortion_model = "plumb_bob"
-            info.D = [0.0] * 5
-            info.K = [float(v) for v in rig.K.ravel()]
-            info.R = [float(v) for v in np.eye(3).ravel()]
-            info.P = [float(v) for v in rig.projection(right).ravel()]
-            self.infos.append(info)
+        self.infos = [camera_info_msg(rig, right, IMAGE_FRAME_IDS[int(right)]) for right in (False, True)]
 
     def write(self, r) -> None:
         import rospy
@@ -107,3 +96,20 @@ def quaternion_from_matrix(R: np.ndarray):
         q[k] = (R[k, i] + R[i, k]) / s
     q = np.array(q)
     return tuple(float(v) for v in q / np.linalg.norm(q))
+
+
+def camera_info_msg(rig, right: bool, frame_id: str, stamp=None):
+    """sensor_msgs/CameraInfo of one rectified camera of ``rig`` (distortion-free, R = identity)."""
+    from sensor_msgs.msg import CameraInfo
+
+    info = CameraInfo()
+    info.header.frame_id = frame_id
+    if stamp is not None:
+        info.header.stamp = stamp
+    info.width, info.height = rig.width, rig.height
+    info.distortion_model = "plumb_bob"
+    info.D = [0.0] * 5
+    info.K = [float(v) for v in rig.K.ravel()]
+    info.R = [float(v) for v in np.eye(3).ravel()]
+    info.P = [float(v) for v in rig.projection(right).ravel()]
+    return info
