@@ -122,8 +122,6 @@ class TrackerConfig:
     buffer_latest_live: float = 0.65
     #: a tracking frame is offered to the buffer every this many frames (feature extraction costs)
     buffer_interval: int = 10
-    #: niceness of the realtime worker thread (re-initialization, templates): frames come first
-    worker_nice: int = 5
 
     # --- 6. re-initialization -----------------------------------------------------------------
     match_ratio: float = 0.8  #: Lowe ratio test on the two nearest descriptors (1 = off)

@@ -22,7 +22,6 @@ frame.  Template extraction for the model buffer also runs in the worker.
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -534,11 +533,6 @@ class _Worker:
     # -- the worker thread
     def _run(self):
         cfg = self.config
-        # background work must not delay the frames: on Linux a thread can lower its own priority
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), cfg.worker_nice)
-        except (AttributeError, OSError):
-            pass
         detector = make_detector(cfg)
         lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
