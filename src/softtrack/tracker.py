@@ -141,8 +141,6 @@ class Tracker:
         poly_in = geometry.validate_polygon(polygon, size)
         self.close()
         self.__init__(self.config)
-        self._size = size
-        self._frame = 0
         p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
         mask = geometry.polygon_mask(poly, p.gray.shape)
@@ -158,6 +156,7 @@ class Tracker:
                           if len(features) >= self.config.min_trackers else points, poly, 1.0)
         self._prev = p
         self._phase = INIT
+        self._size, self._frame = size, 0  # only now: a refused init leaves the tracker un-initialized
         if self.config.mode == "realtime":
             self._worker = _Worker(self.config)
         return self._result(t0, claim=True)
@@ -216,6 +215,8 @@ class Tracker:
         return self._result(t0, claim=False)
 
     def _update_realtime(self, p: Processed, t0: float) -> TrackResult:
+        if self._worker is None:  # closed (e.g. at shutdown) and used again
+            self._worker = _Worker(self.config)
         w = self._worker
         if self._phase == REINIT:
             w.log_frame(self._frame, p.gray)

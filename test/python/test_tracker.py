@@ -196,3 +196,17 @@ def test_realtime_scene_motion_recovers_right_after_an_occluder_leaves():
 def test_thesis_preset_has_no_scene_recovery():
     cfg = TrackerConfig.preset("thesis")
     assert not cfg.scene_recovery and not cfg.exits_are_not_losses and cfg.feature_image == "edges"
+
+
+def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    flat = np.full_like(seq.frames[0], 128)  # no texture: no trackable points inside the polygon
+    with pytest.raises(ValueError, match="trackable"):
+        tr.init(flat, seq.polygon)
+    with pytest.raises(RuntimeError, match="before init"):
+        tr.update(seq.frames[1])
+    tr.init(seq.frames[0], seq.polygon)
+    tr.close()  # closed, then used again: the worker comes back
+    assert tr.update(seq.frames[1]).polygon is not None
+    tr.close()

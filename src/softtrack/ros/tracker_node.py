@@ -111,9 +111,12 @@ class TrackerNode:
         self.tracker = Tracker(self.config)
         self.bridge = CvBridge()
         self.lock = threading.Lock()  # guards the tracker against service calls
+        self.history_lock = threading.Lock()  # guards the received-image history
         self.pending_polygon = None  # (polygon, stamp or None) to apply on the next frame
-        self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, frame)
-        self.keyframes = deque(maxlen=KEYFRAMES)  # (stamp, frame), one a second
+        # every received image (not only the processed ones: the mailbox drops some), as messages,
+        # decoded only when a polygon was drawn on one of them
+        self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, Image message)
+        self.keyframes = deque(maxlen=KEYFRAMES)  # (stamp, Image message), one a second
         self.defined = False
         self.size = None
         self.new_size, self.new_size_count = None, 0
@@ -139,7 +142,7 @@ class TrackerNode:
                 rospy.logerr("softtrack: ~initial_polygon unusable (%s); waiting for set_constraint", exc)
 
         self.mailbox = Mailbox()
-        self.sub = rospy.Subscriber("image", Image, self.mailbox.put, queue_size=1,
+        self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
                                     buff_size=2 ** 24, tcp_nodelay=True)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
@@ -161,7 +164,9 @@ class TrackerNode:
         with self.lock:
             size = self.size
             stamp = None if req.stamp.is_zero() else req.stamp
-            if stamp is not None and not any(s == stamp for s, _ in list(self.history) + list(self.keyframes)):
+            with self.history_lock:
+                kept = [s for s, _ in list(self.history) + list(self.keyframes)]
+            if stamp is not None and stamp not in kept:
                 return SetConstraintResponse(False, f"unknown stamp {stamp.to_sec():.6f}: not among the "
                                                     f"frames of the last {KEYFRAMES * KEYFRAME_PERIOD:.0f} s")
         if size is None:
@@ -182,6 +187,15 @@ class TrackerNode:
         return TriggerResponse(True, "re-initialization requested")
 
     # ------------------------------------------------------------------ processing
+    def on_image(self, msg):
+        with self.history_lock:
+            stamp = msg.header.stamp
+            self.history.append((stamp, msg))
+            if not self.keyframes or (stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
+                    or stamp < self.keyframes[-1][0]:
+                self.keyframes.append((stamp, msg))
+        self.mailbox.put(msg)
+
     def loop(self):
         while not rospy.is_shutdown():
             msg = self.mailbox.take(0.5)
@@ -265,14 +279,10 @@ class TrackerNode:
                 if not self.handle_size_change(size):
                     return
             self.size = size
-            self.history.append((msg.header.stamp, frame))
-            if not self.keyframes or (msg.header.stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
-                    or msg.header.stamp < self.keyframes[-1][0]:
-                self.keyframes.append((msg.header.stamp, frame))
             pending, self.pending_polygon = self.pending_polygon, None
             try:
                 if pending is not None:
-                    result = self.define(pending, msg.header.stamp)
+                    result = self.define(pending, msg, frame)
                     if result is None:
                         return
                 elif not self.defined:
@@ -300,31 +310,46 @@ class TrackerNode:
             out.header.frame_id = strip_frame_id(msg.header.frame_id)
             self.pub_overlay.publish(out)
 
-    def define(self, pending, current_stamp):
+    def decoded(self, msg, size):
+        """The BGR frame of a kept message, if it is still usable (same size, good encoding)."""
+        frame = self.to_bgr(msg)
+        return frame if frame is not None and (frame.shape[1], frame.shape[0]) == size else None
+
+    def define(self, pending, current_msg, current_frame):
         """Starts tracking a new AC on the frame it was drawn on, then brings it to the current one:
         by tracking through the frames since, or, from an older keyframe, by re-initialization
         (the drawn frame is the surgeon's template)."""
         poly, stamp = pending
-        frames = list(self.history)
-        idx = len(frames) - 1
-        if stamp is not None:
-            recent = [i for i, (s, _) in enumerate(frames) if s == stamp]
-            if recent:
-                idx = recent[0]
-            else:
-                key = [f for s, f in self.keyframes if s == stamp]
-                if key:
-                    self.tracker.init(key[0], poly)
-                    self.tracker.force_reinit()
-                    result = self.tracker.update(frames[-1][1])
-                    self.defined = True
-                    rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s "
-                                  "old; re-finding it now", len(poly), (current_stamp - stamp).to_sec())
-                    return result
-                rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
-        result = self.tracker.init(frames[idx][1], poly)
-        for _, f in frames[idx + 1:]:
-            result = self.tracker.update(f)
+        size = (current_frame.shape[1], current_frame.shape[0])
+        current_stamp = current_msg.header.stamp
+        with self.history_lock:
+            history, keyframes = list(self.history), list(self.keyframes)
+        if stamp is not None and stamp != current_stamp:
+            recent = [m for s, m in history if s == stamp]
+            later = [m for s, m in history if stamp < s < current_stamp]
+            drawn = self.decoded(recent[0], size) if recent else None
+            if drawn is not None:
+                result = self.tracker.init(drawn, poly)
+                for m in later:
+                    f = self.decoded(m, size)
+                    if f is not None:
+                        result = self.tracker.update(f)
+                result = self.tracker.update(current_frame)
+                self.defined = True
+                rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+                return result
+            key = [m for s, m in keyframes if s == stamp]
+            drawn = self.decoded(key[0], size) if key else None
+            if drawn is not None:
+                self.tracker.init(drawn, poly)
+                self.tracker.force_reinit()
+                result = self.tracker.update(current_frame)
+                self.defined = True
+                rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s "
+                              "old; re-finding it now", len(poly), (current_stamp - stamp).to_sec())
+                return result
+            rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
+        result = self.tracker.init(current_frame, poly)
         self.defined = True
         rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
         return result
@@ -342,7 +367,6 @@ class TrackerNode:
         scale = np.array(size, float) / np.array(self.size, float)
         poly = np.clip(self.last_polygon * scale, 0, np.array(size, float) - 1)
         rospy.logwarn("softtrack: image size is now %dx%d; re-defining the AC at that size", *size)
-        self.history.clear()
         self.pending_polygon = (poly, None)
         self.new_size = None
         return True
