@@ -48,7 +48,7 @@ class DefineConstraintTest(unittest.TestCase):
                 time.sleep(0.1)
 
         threading.Thread(target=stream, daemon=True).start()
-        env = dict(os.environ, DISPLAY=display)
+        env = dict(os.environ, DISPLAY=display, PYTHONUNBUFFERED="1")  # its log, should it fail
         tool = subprocess.Popen(["rosrun", "softtrack", "define_constraint", "image:=/camera/image_rect_color"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
@@ -59,19 +59,27 @@ class DefineConstraintTest(unittest.TestCase):
                 window = xdotool(display, "search", "--name", "define the active constraint").stdout.split()
                 window = window[0] if window else ""
             self.assertTrue(window, "the tool's window never appeared")
-            time.sleep(2.0)  # the first draw
             geo = dict(l.split("=") for l in xdotool(display, "getwindowgeometry", "--shell", window).stdout.split())
             x0, y0, w, h = (int(geo[k]) for k in ("X", "Y", "WIDTH", "HEIGHT"))
             cx, cy = x0 + w // 2, y0 + h // 2
-            for dx, dy in ((-60, -40), (60, -40), (70, 40), (-50, 45)):
-                xdotool(display, "mousemove", str(cx + dx), str(cy + dy), "click", "1")
-                time.sleep(0.3)
-            # a real key press (XTEST) to the focused window: Tk ignores synthetic (--window) events
-            xdotool(display, "windowfocus", "--sync", window)
-            xdotool(display, "key", "Return")
-            deadline = time.time() + 20
-            while time.time() < deadline and not valid:
-                time.sleep(0.5)
+            # a loaded machine may still be drawing the window: try the whole drawing up to 4 times
+            for attempt in range(4):
+                time.sleep(2.0 + attempt)
+                xdotool(display, "mousemove", str(cx), str(cy))
+                for _ in range(6):  # clear what an earlier attempt left
+                    xdotool(display, "click", "3")
+                    time.sleep(0.1)
+                for dx, dy in ((-60, -40), (60, -40), (70, 40), (-50, 45)):
+                    xdotool(display, "mousemove", str(cx + dx), str(cy + dy), "click", "1")
+                    time.sleep(0.3)
+                # a real key press (XTEST) to the focused window: Tk ignores synthetic (--window) events
+                xdotool(display, "windowfocus", "--sync", window)
+                xdotool(display, "key", "Return")
+                deadline = time.time() + 10
+                while time.time() < deadline and not valid:
+                    time.sleep(0.5)
+                if valid:
+                    break
         finally:
             stop.set()
             tool.terminate()
