@@ -48,6 +48,11 @@ class DefineConstraintTest(unittest.TestCase):
                 time.sleep(0.1)
 
         threading.Thread(target=stream, daemon=True).start()
+        # the tool must show a frame the tracker node has seen: start it once the node listens
+        deadline = time.time() + 30
+        while pub.get_num_connections() < 1 and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
         env = dict(os.environ, DISPLAY=display, PYTHONUNBUFFERED="1")  # its log, should it fail
         tool = subprocess.Popen(["rosrun", "softtrack", "define_constraint", "image:=/camera/image_rect_color"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -84,6 +84,10 @@ class ClickTool:
                 rospy.logerr("define_constraint: %s", exc)
                 return
             (rospy.loginfo if answer.success else rospy.logerr)("define_constraint: %s", answer.message)
+            if not answer.success and "unknown stamp" in answer.message:
+                self.new_frame()  # the tracker never had (or no longer has) this frame
+                self.say("the tracker does not have that frame: here is a new one, draw again")
+                return
             self.say(("sent: " if answer.success else "refused: ") + answer.message)
 
 
