@@ -165,8 +165,10 @@ class TrackerNode:
             size = self.size
             stamp = None if req.stamp.is_zero() else req.stamp
             with self.history_lock:
-                kept = [s for s, _ in list(self.history) + list(self.keyframes)]
-            if stamp is not None and stamp not in kept:
+                recent = [s for s, _ in self.history]
+                keys = [s for s, _ in self.keyframes]
+            if stamp is not None and stamp not in recent and not any(
+                    abs((stamp - k).to_sec()) <= KEYFRAME_PERIOD for k in keys):
                 return SetConstraintResponse(False, f"unknown stamp {stamp.to_sec():.6f}: not among the "
                                                     f"frames of the last {KEYFRAMES * KEYFRAME_PERIOD:.0f} s")
         if size is None:
@@ -338,7 +340,9 @@ class TrackerNode:
                 self.defined = True
                 rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
                 return result
-            key = [m for s, m in keyframes if s == stamp]
+            # the nearest keyframe (within a keyframe period) stands for the frame it was drawn on
+            near = sorted((abs((s - stamp).to_sec()), i) for i, (s, _) in enumerate(keyframes))
+            key = [keyframes[near[0][1]][1]] if near and near[0][0] <= KEYFRAME_PERIOD else []
             drawn = self.decoded(key[0], size) if key else None
             if drawn is not None:
                 self.tracker.init(drawn, poly)
