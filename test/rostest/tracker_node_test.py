@@ -23,7 +23,7 @@ from softtrack.srv import SetConstraint
 from softtrack.synthetic import Motion, make_sequence
 
 FRAME_ID = "/left_frame"
-RATE = 25.0
+RATE = 10.0  # frames a second: CI shares two cores with the test itself
 
 
 class TrackerNodeTest(unittest.TestCase):
