@@ -243,6 +243,16 @@ def print_latency(figures) -> None:
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
     print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
+    by_phase = {}
+    for s, (t_ans, m) in figures["answers"].items():
+        if s in figures["arrivals"]:
+            by_phase.setdefault(m.phase, []).append(((t_ans - figures["arrivals"][s]) * 1000.0,
+                                                    m.processing_ms))
+    for phase, rows in sorted(by_phase.items()):
+        a = np.array(rows)
+        print(f"  {phase:>10}: {len(a):4d} frames, latency median {np.median(a[:, 0]):.1f} / p99 "
+              f"{np.percentile(a[:, 0], 99):.1f} ms, tracker median {np.median(a[:, 1]):.1f} / p99 "
+              f"{np.percentile(a[:, 1], 99):.1f} ms")
 
 
 def main(argv=None) -> int:
