@@ -34,6 +34,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "max_trackers": 10000,
     "scene_recovery": False,
     "exits_are_not_losses": False,
+    "enhance_on": "color",
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -51,7 +52,12 @@ class TrackerConfig:
 
     # --- 1. pre-processing ----------------------------------------------------------------------
     scale: float = 0.5  #: resize factor of the input frame
-    clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab
+    #: what CLAHE, gamma and the Gaussian are applied to: "color" (CLAHE on Lab's L, gamma and blur on
+    #: the three channels, then gray: the thesis) or "gray" (the gray image first: one channel and no
+    #: Lab round trip, about 8x less work at 640x360 -- the Lab conversions were half of a tracked
+    #: frame's time -- for an equalized image that LK and the detectors see nearly the same).
+    enhance_on: str = "gray"
+    clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab, or on the gray image
     clahe_tiles: int = 8  #: CLAHE tile grid (tiles x tiles)
     gamma: float = 0.5  #: gamma correction, out = in ** gamma (brightens dark tissue)
     gaussian_ksize: int = 5  #: Gaussian blur kernel, pixels
@@ -203,6 +209,8 @@ class TrackerConfig:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
         if self.detector not in DETECTORS:
             raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, not {self.detector!r}")
+        if self.enhance_on not in ("color", "gray"):
+            raise ValueError(f"enhance_on must be color or gray, not {self.enhance_on!r}")
         if self.feature_image not in ("edges", "gray"):
             raise ValueError(f"feature_image must be edges or gray, not {self.feature_image!r}")
         if self.reinit_method not in REINIT_METHODS:

@@ -83,3 +83,37 @@ def detect(detector, image: np.ndarray, mask: Optional[np.ndarray] = None,
     resp = np.array([k.response for k in keypoints], np.float32)
     fs = FeatureSet(pts, resp, descriptors)
     return fs.strongest(max_features) if max_features else fs
+
+
+def shi_tomasi_corners(gray: np.ndarray, n: int, min_distance: float,
+                       mask: Optional[np.ndarray] = None, half_resolution: bool = False) -> np.ndarray:
+    """Up to ``n`` Shi-Tomasi corners (N x 2 float32, ``gray``'s pixels) inside ``mask``.
+
+    OpenCV computes the corner response over the whole image whatever the mask, which made this the
+    slowest call of a frame (10-50 ms under load at 640x360): the work is cropped to the mask's
+    bounding box (plus a margin, so the response inside is unchanged).  ``half_resolution`` looks
+    for corners on a 2x smaller image (4x less work) when any well-spread corners will do, e.g. to
+    follow the whole scene: LK refines the motion, not the corner positions.
+    """
+    empty = np.zeros((0, 2), np.float32)
+    if n <= 0:
+        return empty
+    x0 = y0 = 0
+    if mask is not None:
+        x, y, w, h = cv2.boundingRect(mask)
+        if w == 0 or h == 0:
+            return empty
+        margin = 4
+        x0, y0 = max(0, x - margin), max(0, y - margin)
+        x1, y1 = min(gray.shape[1], x + w + margin), min(gray.shape[0], y + h + margin)
+        gray, mask = gray[y0:y1, x0:x1], mask[y0:y1, x0:x1]
+    k = 1.0
+    if half_resolution and min(gray.shape) >= 32:
+        gray = cv2.pyrDown(gray)
+        if mask is not None:
+            mask = cv2.resize(mask, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
+        k, min_distance = 2.0, min_distance / 2.0
+    c = cv2.goodFeaturesToTrack(gray, n, 0.01, min_distance, mask=mask)
+    if c is None:
+        return empty
+    return (c.reshape(-1, 2) * k + np.array([x0, y0], np.float32)).astype(np.float32)

@@ -57,10 +57,16 @@ def clahe_lab(bgr: np.ndarray, clip: float, tiles: int) -> np.ndarray:
 
 
 def equalized_gray(bgr: np.ndarray, config: TrackerConfig) -> np.ndarray:
-    """CLAHE (Lab L) -> gamma -> Gaussian -> gray -> histogram equalization."""
+    """CLAHE -> gamma -> Gaussian -> histogram equalization, ending in gray: on the colour image
+    (CLAHE on Lab L; ``config.enhance_on == "color"``, the thesis) or on its gray image ("gray")."""
+    k = config.gaussian_ksize
+    if config.enhance_on == "gray":
+        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+        img = _clahe(config.clahe_clip_limit, config.clahe_tiles).apply(img)
+        img = cv2.GaussianBlur(cv2.LUT(img, _gamma_lut(config.gamma)), (k, k), 0)
+        return cv2.equalizeHist(img)
     img = clahe_lab(bgr, config.clahe_clip_limit, config.clahe_tiles)
     img = cv2.LUT(img, _gamma_lut(config.gamma))
-    k = config.gaussian_ksize
     img = cv2.GaussianBlur(img, (k, k), 0)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     return cv2.equalizeHist(gray)

@@ -23,6 +23,7 @@ import numpy as np
 
 from softtrack import geometry
 from softtrack.config import TrackerConfig
+from softtrack.features import shi_tomasi_corners
 
 
 @dataclass
@@ -75,8 +76,7 @@ class SceneMotion:
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
     def _corners(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
-        c = cv2.goodFeaturesToTrack(gray, self.config.scene_points, 0.01, 8, mask=mask)
-        return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
+        return shi_tomasi_corners(gray, self.config.scene_points, 8, mask, half_resolution=True)
 
     def _follow(self, prev: np.ndarray, gray: np.ndarray, points: np.ndarray, ref_points: np.ndarray):
         """LK with a forward-backward check; (points, ref_points, H) or None when too few agree."""

@@ -32,7 +32,7 @@ import numpy as np
 
 from softtrack import geometry
 from softtrack.config import TrackerConfig
-from softtrack.features import detect, make_detector
+from softtrack.features import detect, make_detector, shi_tomasi_corners
 from softtrack.model_buffer import ModelBuffer, Template, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.reinit import ReinitOutcome, reinitialize
@@ -444,8 +444,7 @@ def tissue_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
 
 def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
     """Shi-Tomasi corners inside ``mask``: trackers where edge features are scarce."""
-    corners = cv2.goodFeaturesToTrack(gray, n, 0.01, 5, mask=mask) if n > 0 else None
-    return np.zeros((0, 2), np.float32) if corners is None else corners.reshape(-1, 2).astype(np.float32)
+    return shi_tomasi_corners(gray, n, 5, mask)
 
 
 def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,

@@ -23,6 +23,18 @@ def test_preprocess_halves_and_equalizes_a_real_frame():
     assert np.array_equal(p.edges[on], p.gray[on])
 
 
+def test_gray_enhancement_is_close_to_the_thesis_colour_enhancement():
+    """The realtime preset enhances the gray image (one channel) instead of the colour image (Lab
+    CLAHE, three-channel gamma and blur): the equalized images LK tracks must nearly agree."""
+    frame = tissue_image()
+    thesis = preprocess(frame, TrackerConfig.preset("thesis")).gray.astype(float)
+    fast = preprocess(frame, TrackerConfig(enhance_on="gray")).gray.astype(float)
+    assert np.corrcoef(thesis.ravel(), fast.ravel())[0, 1] > 0.9
+    assert np.median(np.abs(thesis - fast)) < 20
+    with pytest.raises(ValueError, match="enhance_on"):
+        TrackerConfig(enhance_on="lab").validate()
+
+
 def test_canny_thresholds_are_relative_to_the_strongest_gradient():
     img = np.zeros((100, 100), np.uint8)
     img[:, 50:] = 200
@@ -82,3 +94,20 @@ def test_model_buffer_groups_and_replacement_rules():
     # a new surgeon definition empties the buffer
     buf.set_surgeon(_template(50, 1.0, 20))
     assert len(buf) == 1
+
+
+def test_corners_cropped_to_the_mask_are_opencvs_corners():
+    from softtrack.features import shi_tomasi_corners
+
+    gray = cv2.cvtColor(cv2.resize(tissue_image(), (640, 360)), cv2.COLOR_BGR2GRAY)
+    mask = np.zeros_like(gray)
+    cv2.circle(mask, (300, 180), 60, 255, -1)
+    expected = cv2.goodFeaturesToTrack(gray, 150, 0.01, 5, mask=mask).reshape(-1, 2)
+    got = shi_tomasi_corners(gray, 150, 5, mask)
+    assert len(got) == len(expected) > 50
+    assert np.allclose(np.sort(got, axis=0), np.sort(expected, axis=0))
+    assert len(shi_tomasi_corners(gray, 150, 5, np.zeros_like(gray))) == 0
+    half = shi_tomasi_corners(gray, 300, 8, mask, half_resolution=True)
+    assert len(half) > 30
+    xi, yi = np.round(half).astype(int).T
+    assert (mask[np.clip(yi, 0, 359), np.clip(xi, 0, 639)] > 0).mean() > 0.9

@@ -138,4 +138,7 @@ def test_bench_prints_median_and_p99(tmp_path):
     assert set(modes) == {"realtime", "templates", "thesis"}
     for m in modes.values():
         assert m["all_frames_ms"]["n"] == 29 and m["all_frames_ms"]["p99"] >= m["all_frames_ms"]["median"] > 0
-        assert m["reinit_attempts"] >= 1
+        # every black-out puts the tracker in re-initialization; in the realtime modes the worker's
+        # attempt may still be running when the 29 frames (fed as fast as possible) are over
+        assert m["reinit_frame_ms"]["n"] >= 1
+    assert modes["thesis"]["reinit_attempts"] >= 1

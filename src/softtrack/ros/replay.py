@@ -169,6 +169,16 @@ def record(out: Path, gt, env, want_rviz: bool, args):
                      tcp_nodelay=True)
     rospy.Subscriber("/softtrack/constraint", ActiveConstraint, on_constraint, queue_size=200,
                      tcp_nodelay=True)
+    diagnostics = {}
+
+    def on_diagnostics(m):
+        for st in m.status:
+            with lock:
+                diagnostics[st.name] = {kv.key: kv.value for kv in st.values}
+
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    rospy.Subscriber("/diagnostics", DiagnosticArray, on_diagnostics, queue_size=20)
     if want_rviz:
         rospy.Subscriber("/softtrack/overlay", Image, on_overlay, queue_size=5, buff_size=2 ** 24)
     start = time.time()
@@ -192,7 +202,7 @@ def record(out: Path, gt, env, want_rviz: bool, args):
     rospy.signal_shutdown("replay over")
     with lock:
         return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
-                "screenshot": shot_taken}
+                "screenshot": shot_taken, "diagnostics": dict(diagnostics)}
 
 
 def score(out: Path, scene: Path, figures) -> int:
@@ -243,6 +253,12 @@ def print_latency(figures) -> None:
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
     print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
+    for name, values in sorted(figures.get("diagnostics", {}).items()):
+        if "dense" in name or "tracker" in name:
+            keep = {k: v for k, v in values.items() if k in (
+                "processed pairs", "dropped pairs", "dropped: busy", "mean matching ms", "received",
+                "processed", "dropped", "synchronized sets")}
+            print(f"  diagnostics {name}: {keep}")
     by_phase = {}
     for s, (t_ans, m) in figures["answers"].items():
         if s in figures["arrivals"]:
