@@ -6,6 +6,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include <opencv2/core.hpp>
 #include <opencv2/calib3d.hpp>
@@ -82,6 +83,10 @@ struct MatcherSettings
   int uniqueness_ratio = 10;  ///< percent
   int speckle_window_size = 100;  ///< pixels; 0 disables the speckle filter
   int speckle_range = 2;      ///< disparity variation within a speckle, pixels
+  /// Horizontal stripes matched in parallel, each by its own thread created by the caller (so they
+  /// share the caller's lowered priority, which OpenCV's pool threads do not); 1 = one call to
+  /// OpenCV, which then parallelizes with its own pool.
+  int threads = 1;
 };
 
 /// `settings` made valid for OpenCV (odd sizes, multiples of 16, P2 > P1, ranges clamped).
@@ -103,9 +108,13 @@ public:
 
   const MatcherSettings& settings() const { return settings_; }
 
+  /// Rows each stripe gets beyond its own on both sides, so that block matching and the cost
+  /// aggregation see the same neighbourhood as in one call (block_size/2 + SGBM's 3-way context).
+  int stripeOverlap() const { return settings_.block_size + 16; }
+
 private:
   MatcherSettings settings_;
-  cv::Ptr<cv::StereoMatcher> matcher_;
+  std::vector<cv::Ptr<cv::StereoMatcher>> matchers_;  ///< one per stripe (scratch buffers inside)
 };
 
 /// Byte layout of an organized point buffer (sensor_msgs/PointCloud2 data or a

@@ -125,11 +125,21 @@ void DenseCloudNodelet::onInit()
   private_nh.param("sync_queue_size", sync_queue_size_, 10);
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
   private_nh.param("matching_nice", matching_nice_, 10);
-  // OpenCV's thread pool is per process (the whole nodelet manager); 0 keeps OpenCV's default.
+  // The matcher splits the image into ~matching_threads stripes, matched by threads that the
+  // (lowered-priority) matching thread creates, so all of matching yields to the tracker. OpenCV's
+  // own pool threads would not: they keep the priority of whoever started the pool, and on a
+  // 2-core machine one of them running SGBM at full priority doubled the tracker's p99 latency.
+  private_nh.param("matching_threads", matching_threads_, 2);
+  matching_threads_ = std::max(1, matching_threads_);
+  // OpenCV's thread pool is per process (the whole nodelet manager); 0 = one thread when the
+  // matcher has its own threads (rectification then runs in the synchronizer's thread), else
+  // OpenCV's default.
   int opencv_threads = 0;
   private_nh.param("opencv_threads", opencv_threads, 0);
   if (opencv_threads > 0)
     cv::setNumThreads(opencv_threads);
+  else if (matching_threads_ > 1)
+    cv::setNumThreads(1);
   queue_size_ = std::max(1, queue_size_);
   sync_queue_size_ = std::max(1, sync_queue_size_);
   sync_check_period_ = std::max(0.1, sync_check_period_);
@@ -247,6 +257,7 @@ void DenseCloudNodelet::configCallback(DenseCloudConfig& config, uint32_t)
   settings.uniqueness_ratio = config.uniqueness_ratio;
   settings.speckle_window_size = config.speckle_size;
   settings.speckle_range = config.speckle_range;
+  settings.threads = matching_threads_;
   settings = normalizeMatcherSettings(settings);
   // Show the values actually used (odd block size, multiple of 16, ...).
   config.disparity_range = settings.num_disparities;

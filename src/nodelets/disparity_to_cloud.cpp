@@ -6,7 +6,9 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <exception>
 #include <sstream>
+#include <thread>
 #include <vector>
 
 #include <opencv2/core/utility.hpp>
@@ -117,13 +119,14 @@ MatcherSettings normalizeMatcherSettings(const MatcherSettings& in)
     s.p2 = 32 * area;
   if (s.p2 <= s.p1)  // OpenCV requires P2 > P1
     s.p2 = s.p1 + 1;
+  s.threads = std::min(16, std::max(1, s.threads));
   return s;
 }
 
-DisparityMatcher::DisparityMatcher(const MatcherSettings& settings)
-  : settings_(normalizeMatcherSettings(settings))
+namespace
 {
-  const MatcherSettings& s = settings_;
+cv::Ptr<cv::StereoMatcher> makeMatcher(const MatcherSettings& s)
+{
   if (s.algorithm == MatcherSettings::BM)
   {
     cv::Ptr<cv::StereoBM> bm = cv::StereoBM::create(s.num_disparities, s.block_size);
@@ -136,15 +139,20 @@ DisparityMatcher::DisparityMatcher(const MatcherSettings& settings)
     bm->setSpeckleWindowSize(s.speckle_window_size);
     bm->setSpeckleRange(s.speckle_range * 16);  // BM compares fixed-point values
     bm->setDisp12MaxDiff(s.disp12_max_diff);
-    matcher_ = bm;
+    return bm;
   }
-  else
-  {
-    // SGBM multiplies speckleRange by 16 itself.
-    matcher_ = cv::StereoSGBM::create(s.min_disparity, s.num_disparities, s.block_size, s.p1, s.p2,
-                                      s.disp12_max_diff, s.prefilter_cap, s.uniqueness_ratio,
-                                      s.speckle_window_size, s.speckle_range, s.sgbm_mode);
-  }
+  // SGBM multiplies speckleRange by 16 itself.
+  return cv::StereoSGBM::create(s.min_disparity, s.num_disparities, s.block_size, s.p1, s.p2,
+                                s.disp12_max_diff, s.prefilter_cap, s.uniqueness_ratio,
+                                s.speckle_window_size, s.speckle_range, s.sgbm_mode);
+}
+}  // namespace
+
+DisparityMatcher::DisparityMatcher(const MatcherSettings& settings)
+  : settings_(normalizeMatcherSettings(settings))
+{
+  for (int i = 0; i < settings_.threads; ++i)
+    matchers_.push_back(makeMatcher(settings_));
 }
 
 void DisparityMatcher::compute(const cv::Mat& left_gray, const cv::Mat& right_gray,
@@ -152,7 +160,39 @@ void DisparityMatcher::compute(const cv::Mat& left_gray, const cv::Mat& right_gr
 {
   CV_Assert(left_gray.type() == CV_8UC1 && right_gray.type() == CV_8UC1 &&
             left_gray.size() == right_gray.size());
-  matcher_->compute(left_gray, right_gray, disparity16);
+  const int rows = left_gray.rows, overlap = stripeOverlap();
+  // stripes much thinner than their overlap would mostly match the overlap
+  const int stripes = std::min<int>(static_cast<int>(matchers_.size()), std::max(1, rows / (4 * overlap)));
+  if (stripes <= 1)
+  {
+    matchers_[0]->compute(left_gray, right_gray, disparity16);
+    return;
+  }
+  disparity16.create(left_gray.size(), CV_16SC1);
+  std::vector<std::exception_ptr> errors(stripes);
+  auto match_stripe = [&](int i) {
+    try
+    {
+      const int y0 = rows * i / stripes, y1 = rows * (i + 1) / stripes;
+      const int a = std::max(0, y0 - overlap), b = std::min(rows, y1 + overlap);
+      cv::Mat part;
+      matchers_[i]->compute(left_gray.rowRange(a, b), right_gray.rowRange(a, b), part);
+      part.rowRange(y0 - a, y1 - a).copyTo(disparity16.rowRange(y0, y1));
+    }
+    catch (...)
+    {
+      errors[i] = std::current_exception();
+    }
+  };
+  std::vector<std::thread> helpers;
+  for (int i = 1; i < stripes; ++i)
+    helpers.emplace_back(match_stripe, i);
+  match_stripe(0);  // the calling thread takes a stripe too
+  for (auto& t : helpers)
+    t.join();
+  for (const auto& e : errors)
+    if (e)
+      std::rethrow_exception(e);
 }
 
 namespace

@@ -208,6 +208,36 @@ TEST(Matcher, RecoversAKnownShiftWithBothAlgorithms)
   }
 }
 
+TEST(Matcher, StripesInThreadsMatchLikeOneCall)
+{
+  // the stripes see their neighbours' rows (the overlap): the result is one call's, up to the
+  // few pixels where the speckle filter or the cost aggregation reached across a stripe border
+  const int shift = 10;
+  const cv::Mat wide = texture(cv::Size(320 + shift, 360), 11);
+  const cv::Mat left = wide(cv::Rect(0, 0, 320, 360)).clone();
+  const cv::Mat right = wide(cv::Rect(shift, 0, 320, 360)).clone();
+  for (auto algorithm : { softtrack::MatcherSettings::SGBM, softtrack::MatcherSettings::BM })
+  {
+    softtrack::MatcherSettings settings;
+    settings.algorithm = algorithm;
+    settings.num_disparities = 32;
+    settings.block_size = algorithm == softtrack::MatcherSettings::BM ? 9 : 5;
+    softtrack::DisparityMatcher one(settings);
+    settings.threads = 3;
+    softtrack::DisparityMatcher striped(settings);
+    cv::Mat a, b;
+    one.compute(left, right, a);
+    striped.compute(left, right, b);
+    ASSERT_EQ(b.size(), a.size());
+    ASSERT_EQ(b.type(), CV_16SC1);
+    cv::Mat differ = cv::abs(a - b) > 16;  // more than one pixel of disparity apart
+    EXPECT_LT(cv::countNonZero(differ), 0.005 * a.total()) << "algorithm " << algorithm;
+  }
+  softtrack::MatcherSettings many;
+  many.threads = 1000;
+  EXPECT_EQ(softtrack::normalizeMatcherSettings(many).threads, 16);
+}
+
 TEST(Matcher, NormalizesSettingsForOpenCV)
 {
   softtrack::MatcherSettings s;
