@@ -43,10 +43,14 @@ target_link_libraries(softtrack_stereo_core ${OpenCV_LIBRARIES})
 add_library(softtrack_polygon_select src/nodelets/polygon_select.cpp)
 target_link_libraries(softtrack_polygon_select ${OpenCV_LIBRARIES})
 
+# Checks of the dense cloud's input messages (camera_info, image layout), gtested without a master.
+add_library(softtrack_input_checks src/nodelets/input_checks.cpp)
+target_link_libraries(softtrack_input_checks ${catkin_LIBRARIES})
+
 add_library(softtrack_nodelets src/nodelets/dense_cloud_nodelet.cpp src/nodelets/constraint_cloud_nodelet.cpp)
 add_dependencies(softtrack_nodelets ${PROJECT_NAME}_gencfg ${PROJECT_NAME}_generate_messages_cpp
                  ${catkin_EXPORTED_TARGETS})
-target_link_libraries(softtrack_nodelets softtrack_stereo_core softtrack_polygon_select ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+target_link_libraries(softtrack_nodelets softtrack_stereo_core softtrack_polygon_select softtrack_input_checks ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
 
 # Disparity/depth of one rectified pair through the same core (accuracy evaluation, docs/dense_cloud.md).
 add_executable(softtrack_stereo_eval src/nodelets/stereo_eval_main.cpp)
@@ -56,7 +60,7 @@ target_link_libraries(softtrack_stereo_eval softtrack_stereo_core ${OpenCV_LIBRA
 add_executable(softtrack_bench_constraint_cloud tools/bench_constraint_cloud.cpp)
 target_link_libraries(softtrack_bench_constraint_cloud softtrack_polygon_select ${catkin_LIBRARIES})
 
-install(TARGETS softtrack_stereo_core softtrack_polygon_select softtrack_nodelets softtrack_stereo_eval
+install(TARGETS softtrack_stereo_core softtrack_polygon_select softtrack_input_checks softtrack_nodelets softtrack_stereo_eval
   ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
@@ -92,6 +96,8 @@ if(CATKIN_ENABLE_TESTING)
   add_rostest(test/rostest/dense_cloud_sim.test DEPENDENCIES softtrack_nodelets)
   catkin_add_gtest(test_polygon_select test/cpp/test_polygon_select.cpp)
   target_link_libraries(test_polygon_select softtrack_polygon_select ${catkin_LIBRARIES})
+  catkin_add_gtest(test_input_checks test/cpp/test_input_checks.cpp)
+  target_link_libraries(test_input_checks softtrack_input_checks ${catkin_LIBRARIES})
   # Tracker node: real tissue under a known motion, services, malformed images.
   catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})

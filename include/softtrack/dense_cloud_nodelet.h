@@ -1,10 +1,9 @@
 // softtrack/DenseCloudNodelet: rectified stereo pair -> organized XYZRGB cloud (see docs/dense_cloud.md).
 #pragma once
 
+#include <array>
 #include <atomic>
 #include <chrono>
-#include <condition_variable>
-#include <thread>
 #include <condition_variable>
 #include <map>
 #include <memory>
@@ -49,6 +48,13 @@ private:
   void onInit() override;
   /// Subscribe to the inputs while any output has a subscriber, unsubscribe otherwise.
   void connectCallback();
+  /// A fresh synchronizer (no queued messages); the caller holds sync_mutex_ (or is onInit).
+  void resetSynchronizer();
+  /// Every input message: counted, then given to the synchronizer (input 0 left image, 1 right
+  /// image, 2 left camera_info, 3 right camera_info); a stamp older than that input's previous one
+  /// resets the synchronizer first.
+  template <int Input, class Message>
+  void onInput(const boost::shared_ptr<const Message>& msg);
   void stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
                       const sensor_msgs::ImageConstPtr& right_image,
                       const sensor_msgs::CameraInfoConstPtr& left_info,
@@ -65,6 +71,8 @@ private:
   void diagnose(diagnostic_updater::DiagnosticStatusWrapper& status);
   /// Count a dropped pair under `reason` and log `detail` (throttled per reason).
   void drop(const std::string& reason, const std::string& detail, int pairs = 1);
+  /// True at most once every kErrorThrottleSeconds per `key` (a drop reason or an event).
+  bool shouldLog(const std::string& key);
 
   // Parameters read once at start.
   bool rectified_input_ = false;
@@ -82,6 +90,10 @@ private:
   message_filters::Subscriber<CameraInfo> left_info_sub_, right_info_sub_;
   std::shared_ptr<message_filters::Synchronizer<ApproximatePolicy>> approximate_sync_filter_;
   std::shared_ptr<message_filters::Synchronizer<ExactPolicy>> exact_sync_filter_;
+  std::mutex sync_mutex_;  // the synchronizer, its inputs' last stamps
+  std::array<ros::Time, 4> last_input_stamps_;
+  static constexpr const char* kInputNames[4] = { "left/image_raw", "right/image_raw", "left/camera_info",
+                                                  "right/camera_info" };
   std::mutex connect_mutex_;
   std::atomic<bool> subscribed_{ false };
   ros::Publisher points_pub_, left_info_pub_, disparity_pub_;
@@ -135,7 +147,9 @@ private:
 
   // Statistics for diagnostics.
   std::mutex stats_mutex_;
-  std::atomic<uint64_t> left_images_{ 0 }, right_images_{ 0 }, left_infos_{ 0 }, right_infos_{ 0 };
+  std::array<std::atomic<uint64_t>, 4> received_{};  // per input, as onInput numbers them
+  uint64_t synchronizer_resets_ = 0;
+  std::string last_frame_pair_;  // left and right camera_info frame ids last noted (worker thread)
   std::atomic<uint64_t> synchronized_sets_{ 0 };
   uint64_t last_left_images_ = 0, last_right_images_ = 0, last_left_infos_ = 0,
            last_right_infos_ = 0, last_synchronized_sets_ = 0;

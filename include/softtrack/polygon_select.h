@@ -2,6 +2,8 @@
 // thesis's 2D-to-3D projection of the active constraint. No ROS node code here, only messages.
 #pragma once
 
+#include <cstdint>
+#include <string>
 #include <vector>
 
 #include <geometry_msgs/Point.h>
@@ -10,6 +12,24 @@
 
 namespace softtrack
 {
+
+/// Why `cloud` is not an organized cloud with float32 x, y, z that selectInsidePolygon can read
+/// (height <= 1 or width 0, a field missing or outside the point, big-endian data, steps or data
+/// shorter than the points they describe), or "" if it is.
+std::string checkOrganizedCloud(const sensor_msgs::PointCloud2& cloud);
+
+/// Why an active constraint of an `image_width` x `image_height` image cannot select the points of
+/// a `cloud_width` x `cloud_height` organized cloud of the same view: a zero size, or a different
+/// aspect (more than 2 % apart: the cloud would be stretched, so it is not that image's cloud).
+/// "" if it can.
+std::string checkConstraintSize(uint32_t image_width, uint32_t image_height, uint32_t cloud_width,
+                                uint32_t cloud_height);
+
+/// Why `polygon` (image pixels) is not a usable constraint of an `image_width` x `image_height`
+/// image: fewer than 3 vertices, a non-finite vertex, or one more than 10 image sizes away from
+/// the image (no tracker output; it would overflow the rasterisation's fixed point). "" if usable.
+std::string checkConstraintPolygon(const std::vector<cv::Point2f>& polygon, uint32_t image_width,
+                                   uint32_t image_height);
 
 /// Scales a polygon given in the pixels of an image of `image_width` x `image_height` to the
 /// rows and columns of a `cloud_width` x `cloud_height` organized cloud (the same camera view).

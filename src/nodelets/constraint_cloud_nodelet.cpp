@@ -7,9 +7,17 @@
 // stamp; empty when the constraint is not valid, so that no stale points stand for a lost AC) and
 // `constraint_marker` (the AC boundary on the surface, a green line strip). Lazy: subscribes only
 // while someone listens. Running in the dense cloud's nodelet manager, clouds are passed by pointer.
+//
+// Bad input never stops the nodelet: a malformed cloud is dropped (not cached); a valid constraint
+// that cannot select points (fewer than 3 vertices, a non-finite vertex, a zero image size or one
+// that is not the cloud's) is counted as dropped and answered with an empty constraint_points, as
+// a not valid one. A stamp older than the previous one of its topic (a bag played with --loop, a
+// restarted tracker) empties both caches. Diagnostics count each reason.
 #include <chrono>
 #include <deque>
+#include <map>
 #include <mutex>
+#include <sstream>
 #include <stdexcept>
 
 #include <boost/bind/bind.hpp>
@@ -42,8 +50,10 @@ private:
     updater_.reset(new diagnostic_updater::Updater(nh, pnh, getName()));
     updater_->setHardwareID("softtrack");
     updater_->add("constraint cloud", this, &ConstraintCloudNodelet::diagnose);
+    // force_update on a wall timer: update() waits for ros::Time, which stands still while a bag
+    // is paused and jumps back when it loops (diagnostics would stop until it caught up).
     diag_timer_ = nh.createWallTimer(ros::WallDuration(1.0),
-                                     [this](const ros::WallTimerEvent&) { updater_->update(); });
+                                     [this](const ros::WallTimerEvent&) { updater_->force_update(); });
   }
 
   void connectCallback()
@@ -67,9 +77,16 @@ private:
 
   void cloudCallback(const sensor_msgs::PointCloud2ConstPtr& cloud)
   {
+    const std::string problem = checkOrganizedCloud(*cloud);
+    if (!problem.empty())
+    {
+      drop("malformed cloud", problem);
+      return;
+    }
     ActiveConstraintConstPtr match;
     {
       std::lock_guard<std::mutex> lock(cache_mutex_);
+      resetIfStampWentBack(last_cloud_stamp_, cloud->header.stamp, "points2");
       match = takeMatching(constraints_, cloud->header.stamp);
       if (!match)
         push(clouds_, cloud);
@@ -83,12 +100,56 @@ private:
     sensor_msgs::PointCloud2ConstPtr match;
     {
       std::lock_guard<std::mutex> lock(cache_mutex_);
+      resetIfStampWentBack(last_constraint_stamp_, constraint->header.stamp, "constraint");
       match = takeMatching(clouds_, constraint->header.stamp);
       if (!match)
         push(constraints_, constraint);
     }
     if (match)
       select(match, constraint);
+  }
+
+  /// Caches hold messages of newer stamps than any to come after a jump back, and would never match
+  /// again (until pushed out): empty them. The caller holds cache_mutex_.
+  void resetIfStampWentBack(ros::Time& last, const ros::Time& stamp, const char* topic)
+  {
+    if (stamp < last)
+    {
+      clouds_.clear();
+      constraints_.clear();
+      last_cloud_stamp_ = last_constraint_stamp_ = ros::Time();
+      {
+        std::lock_guard<std::mutex> lock(stats_mutex_);
+        ++cache_resets_;
+      }
+      if (shouldLog("stamp went back"))
+        NODELET_WARN("constraint cloud: %s stamp went back by %.3f s: caches emptied", topic,
+                     (last - stamp).toSec());
+    }
+    last = stamp;
+  }
+
+  void drop(const std::string& reason, const std::string& detail)
+  {
+    {
+      std::lock_guard<std::mutex> lock(stats_mutex_);
+      ++dropped_;
+      ++drops_by_reason_[reason];
+      last_error_ = reason + ": " + detail;
+    }
+    if (shouldLog(reason))  // throttled per reason, not per call site
+      NODELET_ERROR("constraint cloud: skipped (%s): %s", reason.c_str(), detail.c_str());
+  }
+
+  bool shouldLog(const std::string& key)
+  {
+    std::lock_guard<std::mutex> lock(log_mutex_);
+    const ros::WallTime now = ros::WallTime::now();
+    auto it = last_logged_.find(key);
+    if (it != last_logged_.end() && (now - it->second).toSec() < 5.0)
+      return false;
+    last_logged_[key] = now;
+    return true;
   }
 
   template <class Ptr>
@@ -119,15 +180,29 @@ private:
     std::vector<cv::Point2f> polygon;
     try
     {
-      if (ac->valid && ac->polygon.size() >= 3)
+      std::string problem;
+      if (ac->valid)
       {
         for (const auto& p : ac->polygon)
           polygon.emplace_back(p.x, p.y);
+        problem = checkConstraintPolygon(polygon, ac->image_width, ac->image_height);
+        if (!problem.empty())
+          drop("invalid polygon", problem);
+        else
+        {
+          problem = checkConstraintSize(ac->image_width, ac->image_height, cloud->width, cloud->height);
+          if (!problem.empty())
+            drop("constraint size mismatch", problem);
+        }
+      }
+      if (ac->valid && problem.empty())
+      {
         polygon = scalePolygon(polygon, ac->image_width, ac->image_height, cloud->width, cloud->height);
         out = selectInsidePolygon(*cloud, polygon);
       }
-      else
+      else  // no constraint known for this image: no points (never stale ones)
       {
+        polygon.clear();
         out.header = cloud->header;
         out.fields = cloud->fields;
         out.point_step = cloud->point_step;
@@ -138,10 +213,7 @@ private:
     }
     catch (const std::invalid_argument& e)
     {
-      std::lock_guard<std::mutex> lock(stats_mutex_);
-      ++dropped_;
-      last_error_ = e.what();
-      NODELET_ERROR_THROTTLE(5.0, "constraint cloud: cloud skipped: %s", e.what());
+      drop("malformed cloud", e.what());
       return;
     }
     out.header.stamp = ac->header.stamp;
@@ -183,11 +255,14 @@ private:
   {
     std::lock_guard<std::mutex> lock(stats_mutex_);
     if (dropped_ > 0)
-      st.summary(diagnostic_msgs::DiagnosticStatus::WARN, "clouds dropped: " + last_error_);
+      st.summary(diagnostic_msgs::DiagnosticStatus::WARN, "dropped; last: " + last_error_);
     else
       st.summary(diagnostic_msgs::DiagnosticStatus::OK, "ok");
     st.add("published", published_);
     st.add("dropped", dropped_);
+    for (const auto& entry : drops_by_reason_)
+      st.add("dropped: " + entry.first, entry.second);
+    st.add("cache resets (stamps went back)", cache_resets_);
     st.add("mean ms", published_ ? ms_sum_ / published_ : 0.0);
     st.add("max ms", ms_max_);
     st.add("last points", last_points_);
@@ -195,14 +270,17 @@ private:
 
   int cache_size_ = 10;
   double marker_width_ = 0.0015;
-  std::mutex connect_mutex_, cache_mutex_, stats_mutex_;
+  std::mutex connect_mutex_, cache_mutex_, stats_mutex_, log_mutex_;
   ros::Subscriber cloud_sub_, constraint_sub_;
   ros::Publisher points_pub_, marker_pub_;
   std::deque<sensor_msgs::PointCloud2ConstPtr> clouds_;
   std::deque<ActiveConstraintConstPtr> constraints_;
+  ros::Time last_cloud_stamp_, last_constraint_stamp_;
+  std::map<std::string, ros::WallTime> last_logged_;
   std::shared_ptr<diagnostic_updater::Updater> updater_;
   ros::WallTimer diag_timer_;
-  uint64_t published_ = 0, dropped_ = 0;
+  uint64_t published_ = 0, dropped_ = 0, cache_resets_ = 0;
+  std::map<std::string, uint64_t> drops_by_reason_;
   double ms_sum_ = 0.0, ms_max_ = 0.0;
   uint32_t last_points_ = 0;
   std::string last_error_;

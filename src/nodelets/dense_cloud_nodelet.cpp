@@ -1,6 +1,7 @@
 // softtrack/DenseCloudNodelet: a stereo pair (raw or rectified) -> organized XYZRGB point cloud in the
 // left optical frame, plus the rectified left image at the cloud's resolution. See docs/dense_cloud.md.
 #include "softtrack/dense_cloud_nodelet.h"
+#include "softtrack/input_checks.h"
 
 #include <sys/resource.h>
 #include <sys/syscall.h>
@@ -58,21 +59,6 @@ bool sameCalibration(const sensor_msgs::CameraInfo& a, const sensor_msgs::Camera
          a.P == b.P && a.binning_x == b.binning_x && a.binning_y == b.binning_y &&
          a.roi.x_offset == b.roi.x_offset && a.roi.y_offset == b.roi.y_offset &&
          a.roi.width == b.roi.width && a.roi.height == b.roi.height;
-}
-
-/// Why two camera_info messages are not a rectified stereo pair (equal fx, fy, cy in P), or "".
-std::string checkRectifiedPair(const sensor_msgs::CameraInfo& left, const sensor_msgs::CameraInfo& right)
-{
-  // P = [fx 0 cx Tx; 0 fy cy Ty; 0 0 1 0]: indices 0 (fx), 5 (fy), 6 (cy).
-  if (left.P[0] != right.P[0] || left.P[5] != right.P[5] || left.P[6] != right.P[6])
-  {
-    std::ostringstream why;
-    why << "left and right projections P differ (fx " << left.P[0] << " vs " << right.P[0] << ", fy "
-        << left.P[5] << " vs " << right.P[5] << ", cy " << left.P[6] << " vs " << right.P[6]
-        << "): not a rectified stereo pair";
-    return why.str();
-  }
-  return "";
 }
 
 /// Camera info of the published rectified, downsampled left image.
@@ -138,37 +124,17 @@ void DenseCloudNodelet::onInit()
 
   using boost::placeholders::_1;
   using boost::placeholders::_2;
-  using boost::placeholders::_3;
-  using boost::placeholders::_4;
-  if (approximate_sync_)
-  {
-    approximate_sync_filter_ = std::make_shared<message_filters::Synchronizer<ApproximatePolicy>>(
-        ApproximatePolicy(sync_queue_size_), left_image_sub_, right_image_sub_, left_info_sub_,
-        right_info_sub_);
-    approximate_sync_filter_->registerCallback(
-        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
-    // Without a lower bound on the inter-message period, ApproximateTime holds each set until the
-    // next frame arrives on every topic (one frame of latency) to be sure no better match comes.
-    if (inter_message_lower_bound_ > 0.0)
-      approximate_sync_filter_->setInterMessageLowerBound(ros::Duration(inter_message_lower_bound_));
-  }
-  else
-  {
-    exact_sync_filter_ = std::make_shared<message_filters::Synchronizer<ExactPolicy>>(
-        ExactPolicy(sync_queue_size_), left_image_sub_, right_image_sub_, left_info_sub_,
-        right_info_sub_);
-    exact_sync_filter_->registerCallback(
-        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
-  }
-  // Per-input counters: they tell which stream is missing when nothing synchronizes.
+  resetSynchronizer();
+  // The inputs reach the synchronizer through onInput, which counts them (they tell which stream
+  // is missing when nothing synchronizes) and resets the synchronizer when a stamp goes back.
   left_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
-      [this](const sensor_msgs::ImageConstPtr&) { ++left_images_; }));
+      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<0>(msg); }));
   right_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
-      [this](const sensor_msgs::ImageConstPtr&) { ++right_images_; }));
+      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<1>(msg); }));
   left_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
-      [this](const sensor_msgs::CameraInfoConstPtr&) { ++left_infos_; }));
+      [this](const sensor_msgs::CameraInfoConstPtr& msg) { onInput<2>(msg); }));
   right_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
-      [this](const sensor_msgs::CameraInfoConstPtr&) { ++right_infos_; }));
+      [this](const sensor_msgs::CameraInfoConstPtr& msg) { onInput<3>(msg); }));
 
   reconfigure_server_ =
       std::make_shared<dynamic_reconfigure::Server<DenseCloudConfig>>(reconfigure_mutex_, private_nh);
@@ -196,10 +162,71 @@ void DenseCloudNodelet::onInit()
   match_worker_ = std::thread(&DenseCloudNodelet::matchingLoop, this);
   sync_timer_ = nh.createWallTimer(ros::WallDuration(sync_check_period_),
                                    &DenseCloudNodelet::checkSynchronization, this);
+    // force_update on a wall timer: update() waits for ros::Time, which stands still while a bag
+    // is paused and jumps back when it loops (diagnostics would stop until it caught up).
   diagnostic_timer_ = nh.createWallTimer(
-      ros::WallDuration(0.25), [this](const ros::WallTimerEvent&) { updater_->update(); });
+      ros::WallDuration(1.0), [this](const ros::WallTimerEvent&) { updater_->force_update(); });
   NODELET_INFO("dense cloud: %s input, %s synchronization",
                rectified_input_ ? "rectified" : "raw", approximate_sync_ ? "approximate" : "exact");
+}
+
+void DenseCloudNodelet::resetSynchronizer()
+{
+  // A new synchronizer: message_filters' policies have no reset (ApproximateTime's setReset acts on
+  // the receipt time of a simulated clock only, not on stamps).
+  using boost::placeholders::_1;
+  using boost::placeholders::_2;
+  using boost::placeholders::_3;
+  using boost::placeholders::_4;
+  last_input_stamps_.fill(ros::Time());
+  if (approximate_sync_)
+  {
+    approximate_sync_filter_ = std::make_shared<message_filters::Synchronizer<ApproximatePolicy>>(
+        ApproximatePolicy(sync_queue_size_));
+    approximate_sync_filter_->registerCallback(
+        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
+    // Without a lower bound on the inter-message period, ApproximateTime holds each set until the
+    // next frame arrives on every topic (one frame of latency) to be sure no better match comes.
+    if (inter_message_lower_bound_ > 0.0)
+      approximate_sync_filter_->setInterMessageLowerBound(ros::Duration(inter_message_lower_bound_));
+  }
+  else
+  {
+    exact_sync_filter_ =
+        std::make_shared<message_filters::Synchronizer<ExactPolicy>>(ExactPolicy(sync_queue_size_));
+    exact_sync_filter_->registerCallback(
+        boost::bind(&DenseCloudNodelet::stereoCallback, this, _1, _2, _3, _4));
+  }
+}
+
+template <int Input, class Message>
+void DenseCloudNodelet::onInput(const boost::shared_ptr<const Message>& msg)
+{
+  ++received_[Input];
+  std::lock_guard<std::mutex> lock(sync_mutex_);
+  const ros::Time stamp = msg->header.stamp;
+  if (stamp < last_input_stamps_[Input])
+  {
+    // A bag played with --loop, a restarted driver or a clock reset: both synchronizers assume
+    // stamps that only grow, and would pair or hold the old messages (ExactTime keeps every
+    // unfinished set newer than the last one it sent, and can fill its queue with them).
+    const double back = (last_input_stamps_[Input] - stamp).toSec();
+    resetSynchronizer();
+    {
+      std::lock_guard<std::mutex> stats(stats_mutex_);
+      ++synchronizer_resets_;
+    }
+    std::ostringstream detail;
+    detail << "dense cloud: " << kInputNames[Input] << " stamp went back by " << back
+           << " s: synchronizer reset (its queued messages discarded)";
+    if (shouldLog("stamp went back"))
+      NODELET_WARN("%s", detail.str().c_str());
+  }
+  last_input_stamps_[Input] = stamp;
+  if (approximate_sync_filter_)
+    approximate_sync_filter_->template add<Input>(msg);
+  else
+    exact_sync_filter_->template add<Input>(msg);
 }
 
 void DenseCloudNodelet::connectCallback()
@@ -266,16 +293,21 @@ void DenseCloudNodelet::drop(const std::string& reason, const std::string& detai
     drops_by_reason_[reason] += pairs;
     last_drop_ = reason + ": " + detail;
   }
+  if (shouldLog(reason))
+    NODELET_ERROR("dense cloud: pair dropped (%s): %s", reason.c_str(), detail.c_str());
+}
+
+bool DenseCloudNodelet::shouldLog(const std::string& key)
+{
   // NODELET_ERROR_THROTTLE throttles per call site, which would hide a second reason behind the
   // first: throttle per reason instead.
   std::lock_guard<std::mutex> lock(log_throttle_mutex_);
   const ros::WallTime now = ros::WallTime::now();
-  auto it = last_logged_.find(reason);
-  if (it == last_logged_.end() || (now - it->second).toSec() >= kErrorThrottleSeconds)
-  {
-    last_logged_[reason] = now;
-    NODELET_ERROR("dense cloud: pair dropped (%s): %s", reason.c_str(), detail.c_str());
-  }
+  auto it = last_logged_.find(key);
+  if (it != last_logged_.end() && (now - it->second).toSec() < kErrorThrottleSeconds)
+    return false;
+  last_logged_[key] = now;
+  return true;
 }
 
 DenseCloudNodelet::~DenseCloudNodelet()
@@ -338,12 +370,17 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const auto start = std::chrono::steady_clock::now();
 
   // ---- checks: every failure drops the pair with its reason -----------------------------------
-  const double stamp_difference = std::fabs((left_image->header.stamp - right_image->header.stamp).toSec());
+  // All four stamps: ApproximateTime pairs whatever is nearest, however far apart.
+  const double stamp_difference =
+      stampSpread(left_image->header.stamp, right_image->header.stamp, left_info->header.stamp,
+                  right_info->header.stamp);
   if (approximate_sync_ && stamp_difference > max_stamp_difference_)
   {
     std::ostringstream detail;
-    detail << "left and right image stamps are " << stamp_difference
-           << " s apart (max_stamp_difference " << max_stamp_difference_ << " s)";
+    detail << "stamps of the set are up to " << stamp_difference << " s apart (left image "
+           << left_image->header.stamp << ", right image " << right_image->header.stamp << ", left info "
+           << left_info->header.stamp << ", right info " << right_info->header.stamp
+           << "; max_stamp_difference " << max_stamp_difference_ << " s)";
     drop("not synchronized", detail.str());
     return;
   }
@@ -365,25 +402,42 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   }
   for (const sensor_msgs::Image* image : { left_image.get(), right_image.get() })
   {
-    // cv_bridge trusts step and data: a short buffer would be read past its end.
-    const std::size_t row_bytes = static_cast<std::size_t>(image->width) * enc::numChannels(image->encoding);
-    if (image->step < row_bytes || image->data.size() < static_cast<std::size_t>(image->step) * image->height)
+    const std::string layout_problem = checkImageLayout(*image);
+    if (!layout_problem.empty())
     {
-      std::ostringstream detail;
-      detail << image->width << "x" << image->height << " " << image->encoding << " image with step "
-             << image->step << " and " << image->data.size() << " bytes of data";
-      drop("malformed image", detail.str());
+      drop("malformed image", layout_problem);
+      return;
+    }
+  }
+  for (const sensor_msgs::CameraInfo* info : { left_info.get(), right_info.get() })
+  {
+    const std::string info_problem = checkCameraInfo(*info, rectified_input_, info == left_info.get() ? "left" : "right");
+    if (!info_problem.empty())
+    {
+      drop("invalid camera_info", info_problem);
       return;
     }
   }
   // StereoCameraModel asserts (aborting the whole manager) unless both cameras share a frame and
   // fx, fy, cy: check those first. The right camera's frame is irrelevant here (the cloud is in the
-  // left frame) and the dVRK gives each camera its own, so the model gets the left one.
+  // left frame) and the dVRK gives each camera its own, so the model gets the left one: accepted,
+  // and said once per pair of frame ids (not an error: every dVRK stream has it).
   const std::string rectified_pair_problem = checkRectifiedPair(*left_info, *right_info);
   if (!rectified_pair_problem.empty())
   {
     drop("invalid camera_info", rectified_pair_problem);
     return;
+  }
+  if (left_info->header.frame_id != right_info->header.frame_id)
+  {
+    const std::string frame_pair = left_info->header.frame_id + "\n" + right_info->header.frame_id;
+    if (frame_pair != last_frame_pair_)
+    {
+      last_frame_pair_ = frame_pair;
+      NODELET_INFO("dense cloud: left and right camera_info have different frame ids ('%s', '%s'): "
+                   "the cloud is in the left image's frame",
+                   left_info->header.frame_id.c_str(), right_info->header.frame_id.c_str());
+    }
   }
   image_geometry::StereoCameraModel model;
   try
@@ -413,26 +467,6 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   if (!geometry_problem.empty())
   {
     drop("invalid camera_info", geometry_problem);
-    return;
-  }
-  if (!rectified_input_)
-  {
-    for (const sensor_msgs::CameraInfo* info : { left_info.get(), right_info.get() })
-    {
-      const bool distorted =
-          std::any_of(info->D.begin(), info->D.end(), [](double k) { return k != 0.0; });
-      if (distorted && info->distortion_model != "plumb_bob" && info->distortion_model != "rational_polynomial")
-      {
-        drop("invalid camera_info", "distortion model '" + info->distortion_model +
-                                        "' is not supported (plumb_bob, rational_polynomial)");
-        return;
-      }
-    }
-  }
-  if (!rectified_input_ && (model.left().fx() <= 0.0 || model.left().intrinsicMatrix()(1, 1) <= 0.0 ||
-                            model.right().intrinsicMatrix()(0, 0) <= 0.0))
-  {
-    drop("invalid camera_info", "camera matrix K has a zero focal length: cannot rectify");
     return;
   }
 
@@ -678,8 +712,8 @@ void DenseCloudNodelet::matchAndPublish(MatchJob& job)
 
 void DenseCloudNodelet::checkSynchronization(const ros::WallTimerEvent&)
 {
-  const uint64_t left = left_images_, right = right_images_, left_info = left_infos_,
-                 right_info = right_infos_, sets = synchronized_sets_;
+  const uint64_t left = received_[0], right = received_[1], left_info = received_[2],
+                 right_info = received_[3], sets = synchronized_sets_;
   const uint64_t new_left = left - last_left_images_, new_right = right - last_right_images_;
   const uint64_t new_left_info = left_info - last_left_infos_, new_right_info = right_info - last_right_infos_;
   const uint64_t new_sets = sets - last_synchronized_sets_;
@@ -719,8 +753,11 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   status.add("mean processing ms", processed_pairs_ ? processing_ms_sum_ / processed_pairs_ : 0.0);
   status.add("mean matching ms", processed_pairs_ ? matching_ms_sum_ / processed_pairs_ : 0.0);
   status.add("valid point fraction (last cloud)", last_valid_fraction_);
-  status.add("received left images", static_cast<uint64_t>(left_images_));
-  status.add("received right images", static_cast<uint64_t>(right_images_));
+  status.add("received left images", static_cast<uint64_t>(received_[0]));
+  status.add("received right images", static_cast<uint64_t>(received_[1]));
+  status.add("received left camera_info", static_cast<uint64_t>(received_[2]));
+  status.add("received right camera_info", static_cast<uint64_t>(received_[3]));
+  status.add("synchronizer resets (stamps went back)", synchronizer_resets_);
   status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
   status.add("subscribed", subscribed_ ? "yes" : "no");
 }

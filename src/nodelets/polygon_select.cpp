@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <sstream>
 #include <stdexcept>
 
 #include <opencv2/imgproc.hpp>
@@ -26,15 +27,10 @@ struct XYZ
 
 XYZ xyzOffsets(const sensor_msgs::PointCloud2& cloud)
 {
-  XYZ o{ floatFieldOffset(cloud, "x"), floatFieldOffset(cloud, "y"), floatFieldOffset(cloud, "z") };
-  if (o.x < 0 || o.y < 0 || o.z < 0)
-    throw std::invalid_argument("cloud has no float32 x, y, z fields");
-  if (cloud.height <= 1 || cloud.width == 0)
-    throw std::invalid_argument("cloud is not organized (height <= 1)");
-  if (cloud.data.size() < static_cast<size_t>(cloud.row_step) * cloud.height ||
-      cloud.row_step < cloud.width * cloud.point_step)
-    throw std::invalid_argument("cloud data does not match its width, height and steps");
-  return o;
+  const std::string problem = checkOrganizedCloud(cloud);
+  if (!problem.empty())
+    throw std::invalid_argument(problem);
+  return XYZ{ floatFieldOffset(cloud, "x"), floatFieldOffset(cloud, "y"), floatFieldOffset(cloud, "z") };
 }
 
 inline bool finitePoint(const uint8_t* p, const XYZ& o)
@@ -46,6 +42,90 @@ inline bool finitePoint(const uint8_t* p, const XYZ& o)
   return std::isfinite(x) && std::isfinite(y) && std::isfinite(z);
 }
 }  // namespace
+
+std::string checkOrganizedCloud(const sensor_msgs::PointCloud2& cloud)
+{
+  std::ostringstream why;
+  for (const char* name : { "x", "y", "z" })
+  {
+    const int offset = floatFieldOffset(cloud, name);
+    if (offset < 0)
+      return std::string("cloud has no float32 field ") + name;
+    if (static_cast<std::size_t>(offset) + 4 > cloud.point_step)
+    {
+      why << "cloud field " << name << " at offset " << offset << " lies outside its " << cloud.point_step
+          << "-byte points";
+      return why.str();
+    }
+  }
+  if (cloud.is_bigendian)
+    return "cloud is big-endian";
+  if (cloud.height <= 1 || cloud.width == 0)
+  {
+    why << "cloud is not organized (" << cloud.width << "x" << cloud.height << ")";
+    return why.str();
+  }
+  // size_t arithmetic: the uint32 products overflow 32 bits for absurd sizes.
+  const std::size_t row_bytes = static_cast<std::size_t>(cloud.width) * cloud.point_step;
+  const std::size_t needed = static_cast<std::size_t>(cloud.row_step) * cloud.height;
+  if (cloud.row_step < row_bytes || cloud.data.size() < needed)
+  {
+    why << "cloud data (" << cloud.data.size() << " bytes, row_step " << cloud.row_step
+        << ") does not hold its " << cloud.width << "x" << cloud.height << " points of " << cloud.point_step
+        << " bytes";
+    return why.str();
+  }
+  return "";
+}
+
+std::string checkConstraintSize(uint32_t image_width, uint32_t image_height, uint32_t cloud_width,
+                                uint32_t cloud_height)
+{
+  std::ostringstream why;
+  if (image_width == 0 || image_height == 0 || cloud_width == 0 || cloud_height == 0)
+  {
+    why << "constraint image " << image_width << "x" << image_height << ", cloud " << cloud_width << "x"
+        << cloud_height << ": a size is zero";
+    return why.str();
+  }
+  const double sx = static_cast<double>(cloud_width) / image_width;
+  const double sy = static_cast<double>(cloud_height) / image_height;
+  if (std::fabs(sx - sy) > 0.02 * std::max(sx, sy))
+  {
+    why << "constraint image " << image_width << "x" << image_height << " does not match the "
+        << cloud_width << "x" << cloud_height << " cloud (scales " << sx << " and " << sy << ")";
+    return why.str();
+  }
+  return "";
+}
+
+std::string checkConstraintPolygon(const std::vector<cv::Point2f>& polygon, uint32_t image_width,
+                                   uint32_t image_height)
+{
+  std::ostringstream why;
+  if (polygon.size() < 3)
+  {
+    why << "polygon has " << polygon.size() << " vertices (at least 3)";
+    return why.str();
+  }
+  const float max_x = 10.0f * image_width, max_y = 10.0f * image_height;
+  for (std::size_t i = 0; i < polygon.size(); ++i)
+  {
+    const cv::Point2f& p = polygon[i];
+    if (!std::isfinite(p.x) || !std::isfinite(p.y))
+    {
+      why << "polygon vertex " << i << " is not finite (" << p.x << ", " << p.y << ")";
+      return why.str();
+    }
+    if (std::fabs(p.x) > max_x || std::fabs(p.y) > max_y)
+    {
+      why << "polygon vertex " << i << " (" << p.x << ", " << p.y << ") is far outside the " << image_width
+          << "x" << image_height << " image";
+      return why.str();
+    }
+  }
+  return "";
+}
 
 std::vector<cv::Point2f> scalePolygon(const std::vector<cv::Point2f>& polygon, int image_width,
                                       int image_height, int cloud_width, int cloud_height)

@@ -109,6 +109,54 @@ TEST(PolygonSelect, RefusesUnorganizedOrFieldlessClouds)
   EXPECT_THROW(softtrack::selectInsidePolygon(truncated, square(0, 0, 2, 2)), std::invalid_argument);
 }
 
+TEST(PolygonSelect, RefusesFieldsOutsideThePointAndOverflowingSizes)
+{
+  auto cloud = makeCloud(8, 8, [](int, int) { return false; });
+  EXPECT_EQ(softtrack::checkOrganizedCloud(cloud), "");
+  auto far_field = cloud;
+  far_field.fields[2].offset = 1000;  // z past the 32-byte point: would read past the data
+  EXPECT_NE(softtrack::checkOrganizedCloud(far_field).find("outside"), std::string::npos);
+  EXPECT_THROW(softtrack::selectInsidePolygon(far_field, square(0, 0, 2, 2)), std::invalid_argument);
+  EXPECT_THROW(softtrack::polygonOnSurface(far_field, square(0, 0, 2, 2)), std::invalid_argument);
+  // width * point_step wraps to 0 in 32 bits: the check must not pass with a 0 row_step.
+  auto wrapped = cloud;
+  wrapped.width = 1u << 27;
+  wrapped.row_step = 0;
+  EXPECT_NE(softtrack::checkOrganizedCloud(wrapped), "");
+  auto big_endian = cloud;
+  big_endian.is_bigendian = true;
+  EXPECT_NE(softtrack::checkOrganizedCloud(big_endian), "");
+  auto int_x = cloud;
+  int_x.fields[0].datatype = sensor_msgs::PointField::INT32;
+  EXPECT_NE(softtrack::checkOrganizedCloud(int_x).find("no float32 field x"), std::string::npos);
+}
+
+TEST(PolygonSelect, ConstraintSizeMustBeTheCloudsView)
+{
+  EXPECT_EQ(softtrack::checkConstraintSize(640, 360, 640, 360), "");
+  EXPECT_EQ(softtrack::checkConstraintSize(1280, 720, 640, 360), "");  // same view, scaled
+  EXPECT_EQ(softtrack::checkConstraintSize(1281, 721, 640, 360), "");  // odd full size halved
+  EXPECT_NE(softtrack::checkConstraintSize(0, 360, 640, 360), "");
+  EXPECT_NE(softtrack::checkConstraintSize(640, 0, 640, 360), "");
+  EXPECT_NE(softtrack::checkConstraintSize(640, 480, 640, 360), "");  // another aspect
+}
+
+TEST(PolygonSelect, ConstraintPolygonNeedsThreeFiniteNearbyVertices)
+{
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const float inf = std::numeric_limits<float>::infinity();
+  EXPECT_EQ(softtrack::checkConstraintPolygon(square(10, 10, 20, 20), 64, 48), "");
+  EXPECT_EQ(softtrack::checkConstraintPolygon(square(-30, -30, 90, 70), 64, 48), "");  // partly out
+  EXPECT_NE(softtrack::checkConstraintPolygon({ { 1, 1 }, { 5, 5 } }, 64, 48).find("2 vertices"),
+            std::string::npos);
+  EXPECT_NE(softtrack::checkConstraintPolygon({}, 64, 48), "");
+  EXPECT_NE(softtrack::checkConstraintPolygon({ { 1, 1 }, { nan, 5 }, { 5, 1 } }, 64, 48).find("not finite"),
+            std::string::npos);
+  EXPECT_NE(softtrack::checkConstraintPolygon({ { 1, 1 }, { 5, inf }, { 5, 1 } }, 64, 48), "");
+  EXPECT_NE(softtrack::checkConstraintPolygon({ { 1, 1 }, { 1e9f, 5 }, { 5, 1 } }, 64, 48).find("far outside"),
+            std::string::npos);
+}
+
 int main(int argc, char** argv)
 {
   testing::InitGoogleTest(&argc, argv);
