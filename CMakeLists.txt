@@ -98,6 +98,10 @@ if(CATKIN_ENABLE_TESTING)
   target_link_libraries(test_polygon_select softtrack_polygon_select ${catkin_LIBRARIES})
   catkin_add_gtest(test_input_checks test/cpp/test_input_checks.cpp)
   target_link_libraries(test_input_checks softtrack_input_checks ${catkin_LIBRARIES})
+  # Both nodelets in one manager: malformed input on every topic, stamps going back.
+  catkin_install_python(PROGRAMS test/rostest/nodelet_faults_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/nodelet_faults.test DEPENDENCIES softtrack_nodelets ${PROJECT_NAME}_generate_messages)
   # Tracker node: real tissue under a known motion, services, malformed images.
   catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})

@@ -185,14 +185,14 @@ private:
       {
         for (const auto& p : ac->polygon)
           polygon.emplace_back(p.x, p.y);
-        problem = checkConstraintPolygon(polygon, ac->image_width, ac->image_height);
+        problem = checkConstraintSize(ac->image_width, ac->image_height, cloud->width, cloud->height);
         if (!problem.empty())
-          drop("invalid polygon", problem);
+          drop("constraint size mismatch", problem);
         else
         {
-          problem = checkConstraintSize(ac->image_width, ac->image_height, cloud->width, cloud->height);
+          problem = checkConstraintPolygon(polygon, ac->image_width, ac->image_height);
           if (!problem.empty())
-            drop("constraint size mismatch", problem);
+            drop("invalid polygon", problem);
         }
       }
       if (ac->valid && problem.empty())
