@@ -124,6 +124,11 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tool_distance_replay.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  # The whole pipeline (dvrk.launch, no respawn) under random malformed input on every input topic.
+  catkin_install_python(PROGRAMS test/rostest/fuzz_pipeline_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/fuzz_pipeline.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
   catkin_install_python(PROGRAMS test/rostest/rviz_screenshot_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/rviz_screenshot.test ARGS scene:=${SOFTTRACK_TEST_SCENE}

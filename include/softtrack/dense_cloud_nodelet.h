@@ -8,6 +8,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <set>
 #include <string>
 #include <thread>
 
@@ -149,7 +150,7 @@ private:
   std::mutex stats_mutex_;
   std::array<std::atomic<uint64_t>, 4> received_{};  // per input, as onInput numbers them
   uint64_t synchronizer_resets_ = 0;
-  std::string last_frame_pair_;  // left and right camera_info frame ids last noted (worker thread)
+  std::set<std::string> noted_frame_pairs_;  // left/right camera_info frame ids logged (worker thread)
   std::atomic<uint64_t> synchronized_sets_{ 0 };
   uint64_t last_left_images_ = 0, last_right_images_ = 0, last_left_infos_ = 0,
            last_right_infos_ = 0, last_synchronized_sets_ = 0;

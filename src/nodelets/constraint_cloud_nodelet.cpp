@@ -11,8 +11,8 @@
 // Bad input never stops the nodelet: a malformed cloud is dropped (not cached); a valid constraint
 // that cannot select points (fewer than 3 vertices, a non-finite vertex, a zero image size or one
 // that is not the cloud's) is counted as dropped and answered with an empty constraint_points, as
-// a not valid one. A stamp older than the previous one of its topic (a bag played with --loop, a
-// restarted tracker) empties both caches. Diagnostics count each reason.
+// a not valid one. A stamp more than a second older than the newest of its topic (a bag played
+// with --loop, a restarted camera) empties both caches. Diagnostics count each reason.
 #include <chrono>
 #include <deque>
 #include <map>
@@ -110,11 +110,15 @@ private:
   }
 
   /// Caches hold messages of newer stamps than any to come after a jump back, and would never match
-  /// again (until pushed out): empty them. The caller holds cache_mutex_.
-  void resetIfStampWentBack(ros::Time& last, const ros::Time& stamp, const char* topic)
+  /// again (until pushed out): empty them when a stamp is more than kJumpBackSeconds older than
+  /// the newest of its topic. Smaller steps back are normal on `constraint` (the tracker's watchdog
+  /// stamps its "lost" messages with the current time, frames carry their capture time) and need
+  /// nothing: the caches match by stamp. The caller holds cache_mutex_.
+  void resetIfStampWentBack(ros::Time& newest, const ros::Time& stamp, const char* topic)
   {
-    if (stamp < last)
+    if (!newest.isZero() && (newest - stamp).toSec() > kJumpBackSeconds)
     {
+      const double back = (newest - stamp).toSec();  // before `newest` (one of the two) is cleared
       clouds_.clear();
       constraints_.clear();
       last_cloud_stamp_ = last_constraint_stamp_ = ros::Time();
@@ -123,10 +127,10 @@ private:
         ++cache_resets_;
       }
       if (shouldLog("stamp went back"))
-        NODELET_WARN("constraint cloud: %s stamp went back by %.3f s: caches emptied", topic,
-                     (last - stamp).toSec());
+        NODELET_WARN("constraint cloud: %s stamp went back by %.3f s: caches emptied", topic, back);
     }
-    last = stamp;
+    if (stamp > newest)
+      newest = stamp;
   }
 
   void drop(const std::string& reason, const std::string& detail)
@@ -268,6 +272,7 @@ private:
     st.add("last points", last_points_);
   }
 
+  static constexpr double kJumpBackSeconds = 1.0;
   int cache_size_ = 10;
   double marker_width_ = 0.0015;
   std::mutex connect_mutex_, cache_mutex_, stats_mutex_, log_mutex_;

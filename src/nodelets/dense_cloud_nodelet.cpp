@@ -431,9 +431,8 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   if (left_info->header.frame_id != right_info->header.frame_id)
   {
     const std::string frame_pair = left_info->header.frame_id + "\n" + right_info->header.frame_id;
-    if (frame_pair != last_frame_pair_)
+    if (noted_frame_pairs_.size() < 16 && noted_frame_pairs_.insert(frame_pair).second)  // bounded
     {
-      last_frame_pair_ = frame_pair;
       NODELET_INFO("dense cloud: left and right camera_info have different frame ids ('%s', '%s'): "
                    "the cloud is in the left image's frame",
                    left_info->header.frame_id.c_str(), right_info->header.frame_id.c_str());
