@@ -129,6 +129,11 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/fuzz_pipeline.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  # The nodelets on the test bag played with --loop (stamps and /clock jump back) and paused.
+  catkin_install_python(PROGRAMS test/rostest/bag_loop_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/bag_loop.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
   catkin_install_python(PROGRAMS test/rostest/rviz_screenshot_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/rviz_screenshot.test ARGS scene:=${SOFTTRACK_TEST_SCENE}

@@ -241,6 +241,7 @@ class FuzzPipelineTest(unittest.TestCase):
     def setUp(self):
         rospy.init_node("fuzz_pipeline_test")
         self.seed = int(rospy.get_param("~seed"))
+        self.messages = int(rospy.get_param("~messages", FUZZ_MESSAGES))
         self.lock = threading.Lock()
         self.frames, self.truth = self.load_frames(rospy.get_param("~bag"))
         self.sent = {}  # camera stamp (ns) -> frame index
@@ -355,7 +356,7 @@ class FuzzPipelineTest(unittest.TestCase):
         stereo = [RIG + n for n in ("left/image_raw", "right/image_raw", "left/camera_info", "right/camera_info")]
         fuzz_start, malformed, in_sets, sets = time.time(), 0, 0, 0
         used_camera_stamp = rospy.Time(0)
-        while malformed < FUZZ_MESSAGES:
+        while malformed < self.messages:
             with self.lock:
                 camera_stamp = self.last_camera_stamp
             if camera_stamp != used_camera_stamp and fuzzer.rng.random() < 0.7:

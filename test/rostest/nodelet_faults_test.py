@@ -132,7 +132,7 @@ class NodeletFaultsTest(unittest.TestCase):
         with cls.lock:
             for status in msg.status:
                 for suffix in ("dense cloud", "constraint cloud"):
-                    if status.name.endswith(suffix):
+                    if status.name.endswith(suffix) and "stereo/" in status.name:  # not /exact's
                         cls.diagnostics[suffix] = {kv.key: kv.value for kv in status.values}
 
     @staticmethod
@@ -435,6 +435,48 @@ class NodeletFaultsTest(unittest.TestCase):
         # And forward again to the current time (a bag's next loop starting, a live camera).
         self.assertIsNotNone(self.good_cloud(), "no cloud after the stamps came forward again")
         self.assert_manager_alive("stamps going back")
+
+    def test_5_exact_sync_after_stamps_go_back(self):
+        """ExactTime (the /exact nodelet): unfinished sets at the current time, then a valid stream
+        60 s back in time, as a camera driver restarting with an older clock."""
+        w, h = self.size
+        pub = {name: rospy.Publisher("/exact/" + name, cls, queue_size=20) for name, cls in (
+            ("left/image_raw", Image), ("right/image_raw", Image), ("left/camera_info", CameraInfo),
+            ("right/camera_info", CameraInfo))}
+        clouds = {}
+        sub = rospy.Subscriber("/exact/points2", PointCloud2, lambda m: clouds.setdefault(m.header.stamp.to_nsec(), m),
+                               queue_size=5, buff_size=2 ** 24)
+        deadline = time.time() + 20.0
+        while time.time() < deadline and not all(p.get_num_connections() for p in pub.values()):
+            time.sleep(0.1)
+
+        def publish(stamp, right=True):
+            pub["left/camera_info"].publish(info_msg(stamp, False, w, h))
+            pub["left/image_raw"].publish(image_msg(self.left, stamp))
+            if right:
+                pub["right/camera_info"].publish(info_msg(stamp, True, w, h))
+                pub["right/image_raw"].publish(image_msg(self.right, stamp, frame_id="stereo_right"))
+
+        for _ in range(3):  # the nodelet works
+            publish(rospy.Time.now())
+            time.sleep(1.0 / RATE_HZ)
+        deadline = time.time() + 10.0
+        while time.time() < deadline and not clouds:
+            time.sleep(0.1)
+        self.assertTrue(clouds, "no cloud from the ExactTime nodelet")
+        for _ in range(15):  # more unfinished sets than its queue (10) holds: the right camera stops
+            publish(rospy.Time.now(), right=False)
+            time.sleep(1.0 / RATE_HZ)
+        back = []
+        deadline = time.time() + 10.0
+        while time.time() < deadline and not any(s in clouds for s in back):
+            stamp = rospy.Time.now() - rospy.Duration(60.0)
+            publish(stamp)
+            back.append(stamp.to_nsec())
+            time.sleep(1.0 / RATE_HZ)
+        sub.unregister()
+        self.assertTrue(any(s in clouds for s in back), "ExactTime gave no cloud after the stamps went back")
+        self.assert_manager_alive("exact sync after stamps going back")
 
 
 if __name__ == "__main__":
