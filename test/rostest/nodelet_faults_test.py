@@ -243,6 +243,10 @@ class NodeletFaultsTest(unittest.TestCase):
              "malformed image"),
             ("step far larger than the data", lambda s: dict(right=raw(s, w, h, "bgr8", 2 ** 31, lbytes)),
              "malformed image"),
+            ("16x16 images and camera_info", lambda s: dict(
+                left=image_msg(np.ascontiguousarray(left[:16, :16]), s),
+                right=image_msg(np.ascontiguousarray(right[:16, :16]), s, frame_id="stereo_right"),
+                left_info=info_msg(s, False, 16, 16), right_info=info_msg(s, True, 16, 16)), "image too small"),
             ("camera_info 0x0", lambda s: dict(left_info=info(s, width=0, height=0),
                                                right_info=info(s, True, width=0, height=0)),
              "image size mismatch"),
