@@ -162,8 +162,8 @@ void DenseCloudNodelet::onInit()
   match_worker_ = std::thread(&DenseCloudNodelet::matchingLoop, this);
   sync_timer_ = nh.createWallTimer(ros::WallDuration(sync_check_period_),
                                    &DenseCloudNodelet::checkSynchronization, this);
-    // force_update on a wall timer: update() waits for ros::Time, which stands still while a bag
-    // is paused and jumps back when it loops (diagnostics would stop until it caught up).
+  // force_update on a wall timer: update() waits for ros::Time, which stands still while a bag
+  // is paused and jumps back when it loops (diagnostics would stop until it caught up).
   diagnostic_timer_ = nh.createWallTimer(
       ros::WallDuration(1.0), [this](const ros::WallTimerEvent&) { updater_->force_update(); });
   NODELET_INFO("dense cloud: %s input, %s synchronization",
@@ -411,7 +411,8 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   }
   for (const sensor_msgs::CameraInfo* info : { left_info.get(), right_info.get() })
   {
-    const std::string info_problem = checkCameraInfo(*info, rectified_input_, info == left_info.get() ? "left" : "right");
+    const std::string info_problem =
+        checkCameraInfo(*info, rectified_input_, info == left_info.get() ? "left" : "right");
     if (!info_problem.empty())
     {
       drop("invalid camera_info", info_problem);
