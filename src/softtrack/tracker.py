@@ -280,7 +280,9 @@ class Tracker:
 
     def _resume(self, p: Processed, t0: float) -> TrackResult:
         """Back to tracking on this frame after a re-initialization or a scene recovery."""
-        self._worker.cancel_reinit()
+        worker = self._worker  # close() from another thread (a node shutting down) may clear it
+        if worker is not None:
+            worker.cancel_reinit()
         self._scene = None
         self._phase = TRACKING
         self._prev = p
@@ -403,7 +405,9 @@ class Tracker:
 
     def _submit_reinit(self, p: Processed) -> None:
         feature_image(p, self.config)  # computed here: the worker only reads the frame
-        self._worker.submit_reinit(self._frame, p, self.buffer.templates(), self._last_area)
+        worker = self._worker
+        if worker is not None:
+            worker.submit_reinit(self._frame, p, self.buffer.templates(), self._last_area)
 
     def _maybe_offer_template(self, p: Processed, synchronous: bool) -> None:
         tr, cfg = self._track, self.config
@@ -417,7 +421,9 @@ class Tracker:
             if t is not None:
                 self.buffer.offer_tracking(t, live)
         else:
-            self._worker.submit_template(self._frame, p, tr.polygon.copy(), live)
+            worker = self._worker  # None once closed from another thread
+            if worker is not None:
+                worker.submit_template(self._frame, p, tr.polygon.copy(), live)
 
     def _result(self, t0: float, claim: bool) -> TrackResult:
         tr = self._track

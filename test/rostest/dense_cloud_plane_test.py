@@ -129,8 +129,14 @@ class DenseCloudPlaneTest(unittest.TestCase):
         stamps = []
         rate = rospy.Rate(RATE_HZ)
         end = time.time() + seconds
+        # stamps on a fixed grid one period apart, whatever the publishing delays (rospy.Rate
+        # catching up after a stall of a loaded machine would otherwise bring two sets closer than
+        # max_stamp_difference + the offset, and "half a frame apart" would really be in sync)
+        if getattr(self, "next_stamp", None) is None or self.next_stamp < rospy.Time.now() - rospy.Duration(1.0):
+            self.next_stamp = rospy.Time.now()
         while time.time() < end and not rospy.is_shutdown():
-            stamp = rospy.Time.now()
+            stamp = self.next_stamp
+            self.next_stamp = stamp + rospy.Duration.from_sec(1.0 / RATE_HZ)
             right_stamp = stamp + rospy.Duration.from_sec(right_offset)
             li = copy.deepcopy(left_info or camera_info(stamp, right=False))
             ri = copy.deepcopy(right_info or camera_info(right_stamp, right=True))
