@@ -10,11 +10,20 @@ Parameters: ``~tool_frames`` (list; default the dVRK's PSM1/PSM2 tool tips as in
 simulator bags), ``~warn_distance`` and ``~stop_distance`` (m), ``~max_age`` (s: an older
 constraint is UNKNOWN), ``~instrument_radius``/``~instrument_length`` (m: the instrument's own points
 around its shaft, along the tip frame's -z axis, are left out), ``~max_points`` (a denser constraint
-cloud is thinned to this many points before the k-d tree is built), ``~rate`` (Hz).
+cloud is thinned to this many points before the k-d tree is built), ``~rate`` (Hz),
+``~watchdog_periods``/``~watchdog_min_timeout`` (see below).
+
+Never stale: besides an invalid or old constraint, every tip is UNKNOWN when the constraint or its
+points stop coming: no message for ``~watchdog_periods`` (2) of their usual periods, at least
+``~watchdog_min_timeout`` (0.1 s), measured on the wall clock (a paused bag stops ROS time, and
+a dead tracker node says nothing).  The tips are polled on the wall clock too, so the check runs
+with no input at all.  When ROS time jumps back (a bag played with --loop), the constraint points
+and the remembered poses are dropped; tf2's listener clears its own buffer on such a jump.
 """
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 
@@ -29,9 +38,36 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from softtrack.msg import ActiveConstraint, ToolDistance
 from softtrack.ros.tracker_node import strip_frame_id
-from softtrack.tool_distance import STOP, UNKNOWN, WARN, ConstraintIndex, assess
+from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
 
 COLORS = {UNKNOWN: (0.6, 0.6, 0.6), 1: (0.2, 0.9, 0.2), WARN: (1.0, 0.8, 0.0), STOP: (1.0, 0.1, 0.1)}
+
+
+class Arrivals:
+    """Wall-clock arrival times of one stream: how long since the last message, and whether that
+    is longer than the stream's usual period allows."""
+
+    def __init__(self, periods: float, min_timeout: float):
+        self.periods, self.min_timeout = periods, min_timeout
+        self.last = None
+        self.intervals = collections.deque(maxlen=25)
+
+    def arrived(self) -> None:
+        now = time.monotonic()
+        if self.last is not None:
+            self.intervals.append(now - self.last)
+        self.last = now
+
+    def timeout(self) -> float:
+        period = float(np.median(self.intervals)) if self.intervals else 0.04
+        return max(self.min_timeout, self.periods * period)
+
+    def silent_for(self) -> float:
+        """Seconds since the last message when that is too long, else 0."""
+        if self.last is None:
+            return 0.0
+        quiet = time.monotonic() - self.last
+        return quiet if quiet > self.timeout() else 0.0
 
 
 def cloud_xyz(msg: PointCloud2) -> np.ndarray:
@@ -60,6 +96,13 @@ class ToolDistanceNode:
         self.max_points = int(rospy.get_param("~max_points", 8000))
         if not 0 < self.stop <= self.warn:
             raise ValueError("need 0 < stop_distance <= warn_distance")
+        periods = float(rospy.get_param("~watchdog_periods", 2.0))
+        min_timeout = float(rospy.get_param("~watchdog_min_timeout", 0.1))
+        if periods < 1.0 or min_timeout <= 0:
+            raise ValueError("need watchdog_periods >= 1 and watchdog_min_timeout > 0")
+        self.constraint_arrivals = Arrivals(periods, min_timeout)
+        self.cloud_arrivals = Arrivals(periods, min_timeout)
+        self.last_now = None  # ROS time of the last update, to see time jump back
         self.lock = threading.Lock()
         self.index = None
         self.cloud_frame = ""
@@ -75,10 +118,14 @@ class ToolDistanceNode:
         rospy.Subscriber("/softtrack/constraint", ActiveConstraint, self.on_constraint, queue_size=20)
         rospy.Subscriber("/softtrack/constraint_points", PointCloud2, self.on_cloud, queue_size=2,
                          buff_size=2 ** 24, tcp_nodelay=True)
-        rospy.Timer(rospy.Duration(1.0 / float(rospy.get_param("~rate", 50.0))), self.on_timer)
+        # polled on the wall clock: a rospy.Timer stops with ROS time (paused bag) and ends on a
+        # jump back of it (bag --loop)
+        self.period = 1.0 / float(rospy.get_param("~rate", 50.0))
+        threading.Thread(target=self.poll_loop, name="tool-distance-poll", daemon=True).start()
 
     def on_constraint(self, msg):
         with self.lock:
+            self.constraint_arrivals.arrived()
             self.valid[msg.header.stamp.to_nsec()] = msg.valid
             while len(self.valid) > 50:
                 self.valid.pop(next(iter(self.valid)))
@@ -96,6 +143,7 @@ class ToolDistanceNode:
         t0 = time.perf_counter()
         index = ConstraintIndex(xyz, self.max_points)
         with self.lock:
+            self.cloud_arrivals.arrived()
             self.index = index
             self.cloud_frame = strip_frame_id(msg.header.frame_id)
             self.cloud_stamp = msg.header.stamp
@@ -105,8 +153,47 @@ class ToolDistanceNode:
                        (time.perf_counter() - t0) * 1e3)
         self.update(force=True)
 
-    def on_timer(self, _event):
-        self.update(force=False)
+    def poll_loop(self):
+        next_t = time.monotonic()
+        while not rospy.is_shutdown():
+            next_t += self.period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+            next_t = max(next_t, time.monotonic() - self.period)  # no burst after a stall
+            try:
+                self.update(force=False)
+            except rospy.ROSException:  # shutting down
+                return
+            except Exception as exc:  # the node must outlive anything one poll can do
+                rospy.logerr_throttle(5.0, "tool distance: update failed: %r", exc)
+
+    def check_time_jump(self):
+        """ROS time now; drops the constraint points when it went back: their stamps are of another
+        timeline.  (Read under the lock: two threads' readings must not look like a jump.)"""
+        with self.lock:
+            now = rospy.Time.now()
+            last, self.last_now = self.last_now, now
+            if last is None or now >= last:
+                return now
+            self.index = None
+            self.valid.clear()
+            self.constraint_valid = False
+            self.cloud_stamp = rospy.Time(0)
+            self.last_pose.clear()
+        rospy.logwarn("tool distance: ROS time went back by %.3f s (bag loop?): constraint points dropped",
+                      (last - now).to_sec())
+        return now
+
+    def stale_reason(self, stamp, now) -> str:
+        """Why the constraint cannot be trusted although it says valid ('' when it can)."""
+        quiet = self.constraint_arrivals.silent_for()
+        if quiet:
+            return f"no constraint message for {quiet:.2f} s (tracker or its input stopped)"
+        quiet = self.cloud_arrivals.silent_for()
+        if quiet:
+            return f"no constraint points for {quiet:.2f} s (cloud stopped)"
+        if (stamp - now).to_sec() > self.max_age:
+            return f"the constraint is stamped {(stamp - now).to_sec():.2f} s ahead of ROS time (time jumped back)"
+        return ""
 
     def tip_pose(self, tool):
         """(position, shaft direction) of the tip in the cloud frame, or (None, reason)."""
@@ -122,19 +209,23 @@ class ToolDistanceNode:
         return np.array([p.x, p.y, p.z]), -z_axis, t.header.stamp
 
     def update(self, force: bool):
+        now = self.check_time_jump()
         with self.lock:
             index, frame, stamp, valid = self.index, self.cloud_frame, self.cloud_stamp, self.constraint_valid
+            stale = self.stale_reason(stamp, now) if index is not None else ""
         if not frame:
             return
         markers = MarkerArray()
-        now = rospy.Time.now()
         for k, tool in enumerate(self.tools):
             tip, shaft, info = self.tip_pose(tool)
             pose_stamp = info if tip is not None else now
             key = None if tip is None else tuple(np.round(tip, 5))
             age = (now - stamp).to_sec()
-            a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
-                       self.length, no_tip_reason=info if tip is None else "")
+            if stale and valid:
+                a = Assessment(UNKNOWN, stale)
+            else:
+                a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
+                           self.length, no_tip_reason=info if tip is None else "")
             # publish on new points, on a moved tip, and on any change of level (a constraint that
             # goes stale must turn UNKNOWN even when nothing moves)
             if not force and key == self.last_pose.get(tool) and a.level == self.last_level.get(tool):

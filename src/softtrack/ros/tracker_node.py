@@ -8,7 +8,21 @@ Subscribes ``image`` (the rectified left image; in dvrk.launch the dense-cloud n
 
 Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...] list),
 ``~initial_polygon_scale`` (multiplies it, e.g. 0.5 for a full-resolution polygon on the
-half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name.
+half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name;
+``~state_dir`` (default ``$ROS_HOME/softtrack``, i.e. ``~/.ros/softtrack``) and ``~restore``.
+
+Restarts: every AC definition (service, ``~initial_polygon``) is persisted in ``~state_dir``
+(polygon, image size and the frame it was drawn on; see ac_state.py).  A node that starts in the
+same ROS session (the master's ``/run_id``: a respawn, or the launch restarted against a running
+roscore) defines the AC again on that frame and re-finds it in the current view by
+re-initialization; until then the constraint is published as not valid.  ``~restore``:
+``session`` (default), ``always`` (also a state from an earlier session) or ``never``.  The path
+is a node parameter only: nothing in a service call names a file.
+
+Time jumps: an image stamped earlier than the previous one (a bag played with --loop, a clock
+reset) drops the kept frames and re-initializes the tracker from its model buffer instead of
+tracking across the cut.  Watchdog and diagnostics run on the wall clock (a paused bag stops ROS
+time; a time jump back would end a rospy.Timer).
 
 Latency stays bounded: the subscriber keeps only the newest image (queue_size=1) and hands it to a
 processing thread through a one-slot mailbox; an image replaced before it was processed is counted
@@ -38,6 +52,7 @@ from softtrack.config import TrackerConfig
 from softtrack.geometry import PolygonError, validate_polygon
 from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
+from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
 from softtrack.srv import SetConstraint, SetConstraintResponse
 from softtrack.tracker import FrameError, Tracker
 
@@ -49,6 +64,7 @@ FRAME_HISTORY = 25
 #: 640x360); a polygon on one of these becomes the surgeon's template and is re-found by matching
 KEYFRAMES, KEYFRAME_PERIOD = 60, 1.0
 ENCODINGS = {"bgr8": None, "rgb8": "RGB2BGR", "bgra8": "BGRA2BGR", "rgba8": "RGBA2BGR"}
+RESTORE_MODES = ("session", "always", "never")
 
 
 def strip_frame_id(frame_id: str) -> str:
@@ -82,6 +98,11 @@ def config_from_params() -> TrackerConfig:
     return TrackerConfig.from_mapping(values)
 
 
+def default_state_dir() -> str:
+    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return os.path.join(ros_home, "softtrack")
+
+
 class Mailbox:
     """A one-slot, latest-wins hand-over between the subscriber and the processing thread."""
 
@@ -112,7 +133,8 @@ class TrackerNode:
         self.bridge = CvBridge()
         self.lock = threading.Lock()  # guards the tracker against service calls
         self.history_lock = threading.Lock()  # guards the received-image history
-        self.pending_polygon = None  # (polygon, stamp or None) to apply on the next frame
+        self.pending_polygon = None  # (polygon, stamp or None, source) to apply on the next frame
+        self.pending_restore = None  # a persisted definition to restore on the next frame
         # every received image (not only the processed ones: the mailbox drops some), as messages,
         # decoded only when a polygon was drawn on one of them
         self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, Image message)
@@ -120,7 +142,8 @@ class TrackerNode:
         self.defined = False
         self.size = None
         self.new_size, self.new_size_count = None, 0
-        self.counts = {"received": 0, "processed": 0, "bad_image": 0, "size_change": 0}
+        self.counts = {"received": 0, "processed": 0, "bad_image": 0, "size_change": 0,
+                       "time_jump": 0, "state_error": 0}
         self.last_error = ""
         self.last_ms = float("nan")
         self.last_polygon = None  # the last claimed AC, input pixels (to follow a size change)
@@ -130,23 +153,35 @@ class TrackerNode:
         self.pub_polygon = rospy.Publisher("~polygon", PolygonStamped, queue_size=10)
         self.pub_overlay = rospy.Publisher("~overlay", Image, queue_size=1)
         self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
-        rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
-        rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
+        self.last_stamp = None  # of the last received image, to see time jump back
+        self.time_jumped = False  # set by the subscriber, acted on by the processing thread
 
+        self.session = str(rospy.get_param("/run_id", ""))
+        self.store = ConstraintStore(rospy.get_param("~state_dir", "") or default_state_dir(),
+                                     rospy.get_name(), MAX_VERTICES)
+        self.restore_mode = str(rospy.get_param("~restore", "session"))
+        if self.restore_mode not in RESTORE_MODES:
+            raise ValueError(f"~restore must be one of {', '.join(RESTORE_MODES)}, not {self.restore_mode!r}")
+        self.save_lock, self.save_seq = threading.Lock(), 0
+        self.saved = self.restored_definition()
+        self.pending_restore = self.saved
         initial = rospy.get_param("~initial_polygon", "")
-        if initial:
+        if initial and self.saved is None:
             try:
                 poly = load_polygon_param(initial, float(rospy.get_param("~initial_polygon_scale", 1.0)))
-                self.pending_polygon = (poly, None)
+                self.pending_polygon = (poly, None, "initial_polygon")
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 rospy.logerr("softtrack: ~initial_polygon unusable (%s); waiting for set_constraint", exc)
+        # the services only once the persisted definition is queued: a call wins over it
+        rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
+        rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
 
         self.mailbox = Mailbox()
         self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
                                     buff_size=2 ** 24, tcp_nodelay=True)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
-        rospy.Timer(rospy.Duration(1.0), self.publish_diagnostics)
+        threading.Thread(target=self.diagnostics_loop, name="softtrack-diagnostics", daemon=True).start()
         # watchdog (wall clock: a paused bag stops ROS time): no image for 2.5 frame periods (at
         # least ~watchdog_min_timeout) and the constraint is declared lost, even with no input
         self.watchdog_min_timeout = float(rospy.get_param("~watchdog_min_timeout", 0.1))
@@ -178,7 +213,8 @@ class TrackerNode:
         except PolygonError as exc:
             return SetConstraintResponse(False, str(exc))
         with self.lock:
-            self.pending_polygon = (poly, stamp)
+            self.pending_polygon = (poly, stamp, "service")
+            self.pending_restore = None  # the surgeon's new polygon replaces the persisted one
         return SetConstraintResponse(True, f"active constraint of {len(poly)} vertices accepted")
 
     def on_force_reinit(self, _req):
@@ -192,6 +228,16 @@ class TrackerNode:
     def on_image(self, msg):
         with self.history_lock:
             stamp = msg.header.stamp
+            if self.last_stamp is not None and stamp < self.last_stamp:
+                # the kept frames belong to another timeline: a polygon's stamp could name the
+                # wrong one, and tracking from them across the cut makes no sense
+                rospy.logwarn_throttle(2.0, "softtrack: image stamp went back by %.3f s (bag loop or "
+                                       "time reset): kept frames dropped, re-initializing",
+                                       (self.last_stamp - stamp).to_sec())
+                self.history.clear()
+                self.keyframes.clear()
+                self.time_jumped = True
+            self.last_stamp = stamp
             self.history.append((stamp, msg))
             if not self.keyframes or (stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
                     or stamp < self.keyframes[-1][0]:
@@ -282,15 +328,23 @@ class TrackerNode:
                     return
             self.size = size
             pending, self.pending_polygon = self.pending_polygon, None
+            restore, self.pending_restore = (self.pending_restore, None) if pending is None else (None, None)
+            with self.history_lock:
+                jumped, self.time_jumped = self.time_jumped, False
             try:
                 if pending is not None:
                     result = self.define(pending, msg, frame)
                     if result is None:
                         return
+                elif restore is not None and self.restore(restore, frame):
+                    result = self.tracker.update(frame)
                 elif not self.defined:
                     self.publish(msg, None, "waiting")
                     return
                 else:
+                    if jumped:
+                        self.counts["time_jump"] += 1
+                        self.tracker.force_reinit()  # re-found from the model buffer, not tracked
                     result = self.tracker.update(frame)
             except FrameError as exc:
                 self.count_error("bad_image", str(exc))
@@ -320,8 +374,8 @@ class TrackerNode:
     def define(self, pending, current_msg, current_frame):
         """Starts tracking a new AC on the frame it was drawn on, then brings it to the current one:
         by tracking through the frames since, or, from an older keyframe, by re-initialization
-        (the drawn frame is the surgeon's template)."""
-        poly, stamp = pending
+        (the drawn frame is the surgeon's template).  The definition is persisted."""
+        poly, stamp, source = pending
         size = (current_frame.shape[1], current_frame.shape[0])
         current_stamp = current_msg.header.stamp
         with self.history_lock:
@@ -339,6 +393,7 @@ class TrackerNode:
                 result = self.tracker.update(current_frame)
                 self.defined = True
                 rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+                self.persist(poly, drawn, source)
                 return result
             # the nearest keyframe (within a keyframe period) stands for the frame it was drawn on
             near = sorted((abs((s - stamp).to_sec()), i) for i, (s, _) in enumerate(keyframes))
@@ -351,12 +406,77 @@ class TrackerNode:
                 self.defined = True
                 rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s "
                               "old; re-finding it now", len(poly), (current_stamp - stamp).to_sec())
+                self.persist(poly, drawn, source)
                 return result
             rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
         result = self.tracker.init(current_frame, poly)
         self.defined = True
         rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+        self.persist(poly, current_frame, source)
         return result
+
+    # ------------------------------------------------------------------ persistence
+    def restored_definition(self):
+        """The persisted AC to restore at start-up, or None (a bad state file: one error line)."""
+        if self.restore_mode == "never":
+            return None
+        try:
+            saved = self.store.load()
+        except StateError as exc:
+            self.counts["state_error"] += 1
+            self.last_error = str(exc)
+            rospy.logerr("softtrack: persisted active constraint not restored: %s", exc)
+            return None
+        if saved is None:
+            return None
+        age = time.time() - saved.saved_at
+        if self.restore_mode == "session" and (not self.session or saved.session != self.session):
+            rospy.loginfo("softtrack: the persisted active constraint (%.0f s old) is from another ROS "
+                          "session: not restored (~restore:=always would)", age)
+            return None
+        rospy.loginfo("softtrack: restoring the active constraint defined %.1f s ago (%d vertices on a "
+                      "%dx%d frame, from %s); not valid until it is re-found", age, len(saved.polygon),
+                      saved.size[0], saved.size[1], saved.source or "?")
+        return saved
+
+    def restore(self, saved, frame) -> bool:
+        """Defines the persisted AC on the frame it was drawn on and starts re-finding it in
+        ``frame`` (the first frame after a restart).  Returns False when it cannot be used."""
+        try:
+            drawn, poly = fit_to_size(saved, (frame.shape[1], frame.shape[0]))
+            self.tracker.init(drawn, poly)
+        except (StateError, PolygonError, FrameError) as exc:
+            self.counts["state_error"] += 1
+            self.last_error = f"persisted active constraint not restored: {exc}"
+            rospy.logerr("softtrack: %s; waiting for set_constraint", self.last_error)
+            return False
+        self.tracker.force_reinit()
+        self.defined = True
+        rospy.loginfo("softtrack: persisted active constraint restored; re-finding it in the current view")
+        return True
+
+    def persist(self, poly, frame, source):
+        """Writes the definition to ~state_dir in the background (the frame keeps its budget);
+        of definitions made in quick succession the last one wins."""
+        with self.save_lock:
+            self.save_seq += 1
+            seq = self.save_seq
+        poly, frame = np.array(poly, float), frame.copy()
+
+        def write():
+            with self.save_lock:
+                if seq != self.save_seq:
+                    return  # a newer definition is waiting to be written
+                try:
+                    path = self.store.save(poly, frame, self.session, source)
+                except OSError as exc:
+                    self.counts["state_error"] += 1
+                    self.last_error = f"active constraint not persisted: {exc}"
+                    rospy.logerr("softtrack: %s (a restart would not restore it)", self.last_error)
+                    return
+            rospy.loginfo("softtrack: active constraint persisted in %s", path)
+
+        threading.Thread(target=write, name="softtrack-persist", daemon=True).start()
 
     def handle_size_change(self, size) -> bool:
         """Skips frames of a new size; after a second of them, follows the camera to the new size
@@ -371,7 +491,7 @@ class TrackerNode:
         scale = np.array(size, float) / np.array(self.size, float)
         poly = np.clip(self.last_polygon * scale, 0, np.array(size, float) - 1)
         rospy.logwarn("softtrack: image size is now %dx%d; re-defining the AC at that size", *size)
-        self.pending_polygon = (poly, None)
+        self.pending_polygon = (poly, None, "size_change")
         self.new_size = None
         return True
 
@@ -401,11 +521,19 @@ class TrackerNode:
         poly.polygon.points = out.polygon
         self.pub_polygon.publish(poly)
 
+    def diagnostics_loop(self):
+        while not rospy.is_shutdown():
+            time.sleep(1.0)
+            try:
+                self.publish_diagnostics()
+            except rospy.ROSException:  # shutting down
+                return
+
     def publish_diagnostics(self, _event=None):
         st = DiagnosticStatus()
         st.name = rospy.get_name() + ": tracker"
         st.hardware_id = "softtrack"
-        bad = self.counts["bad_image"] + self.counts["size_change"]
+        bad = self.counts["bad_image"] + self.counts["size_change"] + self.counts["state_error"]
         st.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
         st.message = self.last_error if bad else "ok"
         values = dict(self.counts, dropped=self.mailbox.dropped, defined=self.defined,
@@ -428,7 +556,7 @@ def main():
     cv2.setNumThreads(int(rospy.get_param("~opencv_threads", 1)))
     try:
         TrackerNode()
-    except ValueError as exc:  # a bad tracker parameter: one clear line, not a traceback
+    except ValueError as exc:  # a bad parameter: one clear line, not a traceback
         rospy.logfatal("softtrack: bad parameter: %s", exc)
         raise SystemExit(2)
     rospy.spin()
