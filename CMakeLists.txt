@@ -121,4 +121,10 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/define_constraint_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/define_constraint.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
+  # Restarts and time jumps: dvrk.launch on the exp2 bag in a loop; the tracker node and the nodelet
+  # manager SIGKILLed and respawned, the AC restored from its persisted definition; a paused bag.
+  catkin_install_python(PROGRAMS test/rostest/restart_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/restart.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()

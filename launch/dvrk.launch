@@ -21,7 +21,13 @@
   <!-- rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/') -->
   <arg name="camera_frame" default="left_frame"/>
   <arg name="rviz_args" default=""/>
+  <!-- killed nodes come back (the nodelets reload into a respawned manager once their bond to the
+       dead one times out, ~4 s); the tracker node restores its persisted AC from state_dir -->
   <arg name="respawn" default="true"/>
+  <!-- where the tracker node persists the AC definition ('' = $ROS_HOME/softtrack); restore:
+       session (a node restarted under the same roscore restores it), always, never -->
+  <arg name="state_dir" default=""/>
+  <arg name="restore" default="session"/>
   <!-- instrument tips (tf frames) whose distance to the constraint is published -->
   <arg name="tool_frames" default="[psm1_tool_tip, psm2_tool_tip]"/>
   <arg name="warn_distance" default="0.015"/>
@@ -58,6 +64,8 @@
     <param name="scale" value="1.0"/>
     <param name="initial_polygon" value="$(arg initial_polygon)"/>
     <param name="initial_polygon_scale" value="$(eval 1.0 / float(arg('downsampling_factor')))"/>
+    <param name="state_dir" value="$(arg state_dir)"/>
+    <param name="restore" value="$(arg restore)"/>
   </node>
 
   <node pkg="softtrack" type="tool_distance_node" name="softtrack_tool_distance" output="screen"

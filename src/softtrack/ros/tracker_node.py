@@ -63,6 +63,8 @@ FRAME_HISTORY = 25
 #: and one frame a second for a minute: a surgeon takes a while to draw (bounded memory: ~40 MB at
 #: 640x360); a polygon on one of these becomes the surgeon's template and is re-found by matching
 KEYFRAMES, KEYFRAME_PERIOD = 60, 1.0
+#: while no image comes, the watchdog's "lost" constraint is repeated this often (s, wall clock)
+WATCHDOG_REPEAT = 1.0
 ENCODINGS = {"bgr8": None, "rgb8": "RGB2BGR", "bgra8": "BGRA2BGR", "rgba8": "RGBA2BGR"}
 RESTORE_MODES = ("session", "always", "never")
 
@@ -183,11 +185,13 @@ class TrackerNode:
         self.worker.start()
         threading.Thread(target=self.diagnostics_loop, name="softtrack-diagnostics", daemon=True).start()
         # watchdog (wall clock: a paused bag stops ROS time): no image for 2.5 frame periods (at
-        # least ~watchdog_min_timeout) and the constraint is declared lost, even with no input
+        # least ~watchdog_min_timeout) and the constraint is declared lost, again every
+        # WATCHDOG_REPEAT while no image comes, also when none ever came (a restarted node)
         self.watchdog_min_timeout = float(rospy.get_param("~watchdog_min_timeout", 0.1))
         self.last_image_wall = None
+        self.started_wall = time.monotonic()
         self.frame_period = deque(maxlen=25)
-        self.watchdog_fired = False
+        self.watchdog_fired = None  # when it last published, while the input is stopped
         threading.Thread(target=self.watchdog_loop, name="softtrack-watchdog", daemon=True).start()
         rospy.on_shutdown(self.tracker.close)
 
@@ -295,11 +299,14 @@ class TrackerNode:
                 return
 
     def watchdog(self):
-        """Publishes an invalid ActiveConstraint (phase "lost") once the input has stopped."""
-        last = self.last_image_wall
-        if last is None or self.watchdog_fired or time.monotonic() - last < self.watchdog_timeout():
+        """Publishes an invalid ActiveConstraint (phase "lost") once the input has stopped, and
+        again every WATCHDOG_REPEAT while it stays stopped."""
+        last = self.last_image_wall if self.last_image_wall is not None else self.started_wall
+        now = time.monotonic()
+        if now - last < self.watchdog_timeout() or (
+                self.watchdog_fired is not None and now - self.watchdog_fired < WATCHDOG_REPEAT):
             return
-        self.watchdog_fired = True
+        self.watchdog_fired = now
         out = ActiveConstraint()
         out.header.stamp = rospy.Time.now()
         out.header.frame_id = self.last_frame_id
@@ -312,10 +319,10 @@ class TrackerNode:
 
     def process(self, msg):
         now = time.monotonic()
-        if self.last_image_wall is not None and not self.watchdog_fired:
+        if self.last_image_wall is not None and self.watchdog_fired is None:
             self.frame_period.append(now - self.last_image_wall)
         self.last_image_wall = now
-        self.watchdog_fired = False
+        self.watchdog_fired = None
         self.last_frame_id = strip_frame_id(msg.header.frame_id)
         self.counts["received"] += 1
         frame = self.to_bgr(msg)
