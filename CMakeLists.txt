@@ -127,4 +127,8 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/restart.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  catkin_install_python(PROGRAMS test/rostest/time_jump_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/time_jump.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()

@@ -179,6 +179,9 @@ class ToolDistanceNode:
             self.constraint_valid = False
             self.cloud_stamp = rospy.Time(0)
             self.last_pose.clear()
+        # the listener clears it too, but only when the next tf message comes: until then a lookup
+        # would give the old timeline's poses
+        self.tf_buffer.clear()
         rospy.logwarn("tool distance: ROS time went back by %.3f s (bag loop?): constraint points dropped",
                       (last - now).to_sec())
         return now
