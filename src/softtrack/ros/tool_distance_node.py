@@ -103,6 +103,7 @@ class ToolDistanceNode:
         self.constraint_arrivals = Arrivals(periods, min_timeout)
         self.cloud_arrivals = Arrivals(periods, min_timeout)
         self.last_now = None  # ROS time of the last update, to see time jump back
+        self.dropped_reason = ""  # why there are no constraint points although some came
         self.lock = threading.Lock()
         self.index = None
         self.cloud_frame = ""
@@ -145,6 +146,7 @@ class ToolDistanceNode:
         with self.lock:
             self.cloud_arrivals.arrived()
             self.index = index
+            self.dropped_reason = ""
             self.cloud_frame = strip_frame_id(msg.header.frame_id)
             self.cloud_stamp = msg.header.stamp
             # an empty cloud is what the constraint cloud sends for an invalid constraint
@@ -175,6 +177,7 @@ class ToolDistanceNode:
             if last is None or now >= last:
                 return now
             self.index = None
+            self.dropped_reason = f"ROS time went back by {(last - now).to_sec():.2f} s: waiting for new constraint points"
             self.valid.clear()
             self.constraint_valid = False
             self.cloud_stamp = rospy.Time(0)
@@ -215,7 +218,7 @@ class ToolDistanceNode:
         now = self.check_time_jump()
         with self.lock:
             index, frame, stamp, valid = self.index, self.cloud_frame, self.cloud_stamp, self.constraint_valid
-            stale = self.stale_reason(stamp, now) if index is not None else ""
+            stale = self.stale_reason(stamp, now) if index is not None else self.dropped_reason
         if not frame:
             return
         markers = MarkerArray()
@@ -224,7 +227,7 @@ class ToolDistanceNode:
             pose_stamp = info if tip is not None else now
             key = None if tip is None else tuple(np.round(tip, 5))
             age = (now - stamp).to_sec()
-            if stale and valid:
+            if stale and (valid or index is None):
                 a = Assessment(UNKNOWN, stale)
             else:
                 a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
