@@ -54,7 +54,10 @@ from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
 from softtrack.srv import SetConstraint, SetConstraintResponse
-from softtrack.tracker import FrameError, Tracker
+
+# softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
+# it once the services and the watchdog are up, so that a restarted node answers sooner
+FrameError = Tracker = None
 
 #: the most vertices a service call may define (larger is refused: bounded work per frame)
 MAX_VERTICES = 256
@@ -131,7 +134,7 @@ class Mailbox:
 class TrackerNode:
     def __init__(self):
         self.config = config_from_params()
-        self.tracker = Tracker(self.config)
+        self.tracker = None  # made by start()
         self.bridge = CvBridge()
         self.lock = threading.Lock()  # guards the tracker against service calls
         self.history_lock = threading.Lock()  # guards the received-image history
@@ -177,13 +180,7 @@ class TrackerNode:
         # the services only once the persisted definition is queued: a call wins over it
         rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
         rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
-
         self.mailbox = Mailbox()
-        self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
-                                    buff_size=2 ** 24, tcp_nodelay=True)
-        self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
-        self.worker.start()
-        threading.Thread(target=self.diagnostics_loop, name="softtrack-diagnostics", daemon=True).start()
         # watchdog (wall clock: a paused bag stops ROS time): no image for 2.5 frame periods (at
         # least ~watchdog_min_timeout) and the constraint is declared lost, again every
         # WATCHDOG_REPEAT while no image comes, also when none ever came (a restarted node)
@@ -193,7 +190,19 @@ class TrackerNode:
         self.frame_period = deque(maxlen=25)
         self.watchdog_fired = None  # when it last published, while the input is stopped
         threading.Thread(target=self.watchdog_loop, name="softtrack-watchdog", daemon=True).start()
+
+    def start(self):
+        """The tracker itself, then the input: the services and the watchdog already run."""
+        global FrameError, Tracker
+        from softtrack.tracker import FrameError, Tracker
+
+        self.tracker = Tracker(self.config)
         rospy.on_shutdown(self.tracker.close)
+        self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
+        self.worker.start()
+        threading.Thread(target=self.diagnostics_loop, name="softtrack-diagnostics", daemon=True).start()
+        self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
+                                    buff_size=2 ** 24, tcp_nodelay=True)
 
     # ------------------------------------------------------------------ services
     def on_set_constraint(self, req):
@@ -562,7 +571,7 @@ def main():
     # tracker's own background worker already gives it a second core.
     cv2.setNumThreads(int(rospy.get_param("~opencv_threads", 1)))
     try:
-        TrackerNode()
+        TrackerNode().start()
     except ValueError as exc:  # a bad parameter: one clear line, not a traceback
         rospy.logfatal("softtrack: bad parameter: %s", exc)
         raise SystemExit(2)
