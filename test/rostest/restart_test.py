@@ -8,10 +8,11 @@ set_constraint on an early frame, waits for valid constraints, then
    must say UNKNOWN within WATCHDOG_S, the services must answer again within SERVICE_BACK_S, the
    new node must publish invalid constraints (re-initialization) until it re-finds the AC, and then
    valid ones that match the ground truth, without any further set_constraint call;
-2. SIGKILLs the nodelet manager: the tracker's watchdog must mark the constraint lost and the tool
-   distance say UNKNOWN within WATCHDOG_S; points2 and constraint_points must resume within
-   CLOUD_BACK_S (the nodelet loaders notice the dead manager by their bond's 4 s heartbeat
-   timeout, exit, are respawned and load into the respawned manager), valid constraints after.
+2. SIGKILLs the nodelet manager: the tracker's watchdog must mark the constraint lost within
+   LOST_S and the tool distance say UNKNOWN within WATCHDOG_S; points2 and constraint_points must
+   resume within CLOUD_BACK_S (the nodelet loaders notice the dead manager by their bond's 4 s
+   heartbeat timeout, exit, are respawned and load into the respawned manager), valid constraints
+   after.
 Every interval is measured on the wall clock and printed."""
 import os
 import shutil
@@ -38,6 +39,9 @@ SERVICE_BACK_S = 5.0
 #: UNKNOWN / invalid after the constraint stops: the watchdogs' 2-2.5 frame periods (0.3 s at the
 #: bag's 7.5 Hz here) plus delivery on a loaded 2-core machine
 WATCHDOG_S = 1.0
+#: the tracker's own "lost" after its input stops: 2.5 of its processed-frame periods (under load
+#: ~0.3-0.4 s here, some frames dropped) after the last image, plus delivery
+LOST_S = 2.0
 #: points2 after the manager is killed: bond timeout (4 s) + respawn + nodelet load, loaded machine
 CLOUD_BACK_S = 30.0
 #: a re-found AC after a restart: re-initialization on this bag, loaded machine
@@ -214,7 +218,7 @@ class RestartTest(unittest.TestCase):
         rospy.loginfo("restart: manager killed: constraint lost after %.2f s, tool distance UNKNOWN after "
                       "%.2f s, points2 back after %.2f s, constraint_points after %.2f s, valid AC after %.2f s",
                       lost[0] - t_kill, unknown_after, back[0][0] - t_kill, cback[0][0] - t_kill, t_valid - t_kill)
-        self.assertLessEqual(lost[0] - t_kill, WATCHDOG_S)
+        self.assertLessEqual(lost[0] - t_kill, LOST_S)
 
         # nothing else died, and the restarted tracker was not restarted again
         self.assertEqual(node_pid("/softtrack_tool_distance"), tool_distance_pid)

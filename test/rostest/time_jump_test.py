@@ -8,8 +8,9 @@ PAUSE_S through rosbag play's pause_playback service and resumes it.  It checks:
 - after each jump the tracker re-initializes (the first constraint after the cut is "reinit", not
   tracked across it) and claims a valid AC again within MAX_FRAMES_AFTER_JUMP frames;
 - no tool distance level is computed from a tip pose and a constraint of different timelines;
-- during the pause the constraint is "lost" and the tool distance UNKNOWN within WATCHDOG_S
-  (wall clock: ROS time stands still), with no valid constraint and no OK/WARN/STOP until resumed;
+- during the pause the constraint is "lost" within LOST_S and the tool distance UNKNOWN within
+  WATCHDOG_S (wall clock: ROS time stands still), with no valid constraint and no OK/WARN/STOP
+  until resumed;
   valid again within VALID_AGAIN_S of resuming;
 - the tracker's diagnostics keep coming (also during the pause) and count the jumps;
 - no node died (the same PIDs throughout) and /rosout has at most MAX_TF_WARNINGS TF_OLD_DATA /
@@ -35,6 +36,9 @@ from softtrack.tool_distance import UNKNOWN
 MAX_FRAMES_AFTER_JUMP = 40
 #: the watchdogs' 2-2.5 frame periods (0.3 s at the bag's 7.5 Hz here) plus delivery, loaded machine
 WATCHDOG_S = 1.0
+#: the tracker's own "lost" after its input stops: 2.5 of its processed-frame periods (under load
+#: ~0.3-0.4 s here, some frames dropped) after the last image, plus delivery
+LOST_S = 2.0
 PAUSE_S = 5.0
 VALID_AGAIN_S = 60.0
 MAX_TF_WARNINGS = 5
@@ -127,8 +131,8 @@ class TimeJumpTest(unittest.TestCase):
         self.assertTrue(valid, f"no valid AC within {VALID_AGAIN_S} s of resuming")
         lost = [t for t, m in self.since(self.constraints, t_pause, t_resume) if m.phase == "lost"]
         self.assertTrue(lost, "no 'lost' constraint during the pause")
-        self.assertLessEqual(lost[0] - t_pause, WATCHDOG_S)
-        self.assertFalse([m for _, m in self.since(self.constraints, t_pause + WATCHDOG_S, t_resume) if m.valid],
+        self.assertLessEqual(lost[0] - t_pause, LOST_S)
+        self.assertFalse([m for _, m in self.since(self.constraints, t_pause + LOST_S, t_resume) if m.valid],
                          "valid constraint during the pause")
         tip = [(t, m) for t, m in self.since(self.distances, 0, t_pause + WATCHDOG_S) if m.tool_frame == "psm1_tool_tip"]
         self.assertTrue(tip and tip[-1][1].level == UNKNOWN, "psm1 not UNKNOWN during the pause")

@@ -177,7 +177,8 @@ class ToolDistanceNode:
             if last is None or now >= last:
                 return now
             self.index = None
-            self.dropped_reason = f"ROS time went back by {(last - now).to_sec():.2f} s: waiting for new constraint points"
+            self.dropped_reason = (f"ROS time went back by {(last - now).to_sec():.2f} s: waiting for new "
+                                   "constraint points")
             self.valid.clear()
             self.constraint_valid = False
             self.cloud_stamp = rospy.Time(0)

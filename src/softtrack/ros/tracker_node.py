@@ -328,7 +328,9 @@ class TrackerNode:
 
     def process(self, msg):
         now = time.monotonic()
-        if self.last_image_wall is not None and self.watchdog_fired is None:
+        if self.last_image_wall is not None:
+            # every interval, also one the watchdog fired in: a stream slower than the first guess
+            # (0.1 s) must be learned, and the median ignores the odd pause
             self.frame_period.append(now - self.last_image_wall)
         self.last_image_wall = now
         self.watchdog_fired = None
