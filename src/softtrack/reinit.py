@@ -21,7 +21,6 @@ from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
-from sklearn.cluster import DBSCAN
 
 from softtrack import geometry
 from softtrack.config import TrackerConfig
@@ -103,6 +102,8 @@ def largest_cluster(points: np.ndarray, eps: float, min_samples: int) -> np.ndar
     """Boolean mask of the points in DBSCAN's largest cluster (all False when there is none)."""
     if len(points) < min_samples:
         return np.zeros(len(points), bool)
+    from sklearn.cluster import DBSCAN  # scikit-learn takes ~1-2 s to import: paid on first use, not at node start
+
     labels = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(points)
     valid = labels[labels >= 0]
     if len(valid) == 0:

@@ -539,6 +539,9 @@ class _Worker:
     # -- the worker thread
     def _run(self):
         cfg = self.config
+        # scikit-learn (DBSCAN) is imported here, in the background, rather than by whoever imports
+        # softtrack (a node would start ~2 s later) or by the first re-initialization (late by as much)
+        import sklearn.cluster  # noqa: F401
         detector = make_detector(cfg)
         lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
