@@ -33,7 +33,9 @@
   <arg name="warn_distance" default="0.015"/>
   <arg name="stop_distance" default="0.006"/>
   <arg name="tool_distance" default="true"/>
-  <!-- OpenCV threads of the stereo matcher's process (0 = OpenCV's default: one per core) -->
+  <!-- the stereo matcher's threads (lower priority than the tracker: they split the image in stripes),
+       and OpenCV's own pool in the matcher's process (0 = 1 thread when matching_threads > 1) -->
+  <arg name="matching_threads" default="2"/>
   <arg name="opencv_threads" default="0"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
@@ -48,6 +50,7 @@
       <param name="rectified" value="$(arg rectified)"/>
       <param name="downsampling_factor" value="$(arg downsampling_factor)"/>
       <param name="opencv_threads" value="$(arg opencv_threads)"/>
+      <param name="matching_threads" value="$(arg matching_threads)"/>
     </node>
     <node pkg="nodelet" type="nodelet" name="constraint_cloud" output="screen" respawn="$(arg respawn)"
           args="load softtrack/ConstraintCloudNodelet softtrack_manager">
