@@ -24,6 +24,7 @@ and the remembered poses are dropped; tf2's listener clears its own buffer on su
 from __future__ import annotations
 
 import collections
+import gc
 import threading
 import time
 
@@ -282,4 +283,7 @@ def main():
     except ValueError as exc:
         rospy.logfatal("softtrack tool distance: bad parameter: %s", exc)
         raise SystemExit(2)
+    # what start-up made (rospy, tf2, scipy) is never garbage: keep full collections, which would
+    # walk all of it (tens of ms), to what the node allocates from now on
+    gc.freeze()
     rospy.spin()

@@ -31,6 +31,7 @@ as dropped.  Bad images get a throttled error naming the reason and are counted;
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -258,6 +259,7 @@ class TrackerNode:
         self.mailbox.put(msg)
 
     def loop(self):
+        frozen = False
         while not rospy.is_shutdown():
             msg = self.mailbox.take(0.5)
             if msg is None:
@@ -266,6 +268,13 @@ class TrackerNode:
                 self.process(msg)
             except Exception as exc:  # the node must outlive anything one image can do
                 self.count_error("bad_image", f"processing failed: {exc!r}")
+            if not frozen and self.counts["processed"] >= 50:
+                # A full garbage collection walks every object of rospy, OpenCV, scikit-*: ~120k
+                # of them, 40-170 ms in which no frame is processed. Once warm (the worker has
+                # imported what it needs), everything alive is moved out of the collector's sight
+                # (no collect() first: that would be the very pause avoided).
+                gc.freeze()
+                frozen = True
 
     def count_error(self, key, reason):
         self.counts[key] += 1
