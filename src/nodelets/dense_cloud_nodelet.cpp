@@ -304,7 +304,13 @@ void DenseCloudNodelet::drop(const std::string& reason, const std::string& detai
     drops_by_reason_[reason] += pairs;
     last_drop_ = reason + ": " + detail;
   }
-  if (shouldLog(reason))
+  if (!shouldLog(reason))
+    return;
+  // "busy" is the newest-pair-wins policy at work when the input outpaces matching (counted in
+  // diagnostics): a warning, not an error; every other reason is bad input.
+  if (reason == "busy")
+    NODELET_WARN("dense cloud: pair dropped (%s): %s", reason.c_str(), detail.c_str());
+  else
     NODELET_ERROR("dense cloud: pair dropped (%s): %s", reason.c_str(), detail.c_str());
 }
 

@@ -22,6 +22,7 @@ frame.  Template extraction for the model buffer also runs in the worker.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass
@@ -400,7 +401,12 @@ class Tracker:
 
     def _record(self, outcome: ReinitOutcome) -> None:
         self.last_reinit = outcome
-        self.reinit_history.append(outcome)
+        # the history keeps the figures, not the arrays: a full outcome holds its mask, features and
+        # template (~0.3 MB at 640x360), and a thousand of them grew a node by 4-5 MB a minute in
+        # the soak, where re-initializations come every few seconds
+        self.reinit_history.append(dataclasses.replace(
+            outcome, tracker_points=None, tracker_features=None, mask=None, cluster_points=None,
+            template=None))
         del self.reinit_history[:-1000]  # bounded: a tracker runs for hours
 
     def _submit_reinit(self, p: Processed) -> None:

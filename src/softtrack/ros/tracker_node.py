@@ -149,7 +149,7 @@ class TrackerNode:
         self.size = None
         self.new_size, self.new_size_count = None, 0
         self.counts = {"received": 0, "processed": 0, "bad_image": 0, "size_change": 0,
-                       "time_jump": 0, "state_error": 0}
+                       "time_jump": 0, "state_error": 0, "dropped_in_transport": 0}
         self.last_error = ""
         self.last_ms = float("nan")
         self.last_polygon = None  # the last claimed AC, input pixels (to follow a size change)
@@ -160,6 +160,7 @@ class TrackerNode:
         self.pub_overlay = rospy.Publisher("~overlay", Image, queue_size=1)
         self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
         self.last_stamp = None  # of the last received image, to see time jump back
+        self.last_seq = None  # its header.seq, to count the frames lost on the way
         self.time_jumped = False  # set by the subscriber, acted on by the processing thread
 
         self.session = str(rospy.get_param("/run_id", ""))
@@ -252,6 +253,20 @@ class TrackerNode:
                 self.keyframes.clear()
                 self.time_jumped = True
             self.last_stamp = stamp
+            # roscpp numbers each message it publishes: a gap is frames lost before this callback
+            # (rospy's queue of one, the publisher's queue), which nothing else would count
+            seq = msg.header.seq
+            if self.last_seq is not None and self.last_seq < seq <= self.last_seq + 100000:
+                self.counts["dropped_in_transport"] += seq - self.last_seq - 1
+            self.last_seq = seq
+            # the watchdog watches arrivals: a frame that takes long to process is not "no image"
+            now = time.monotonic()
+            if self.last_image_wall is not None:
+                # every interval, also one the watchdog fired in: a stream slower than the first
+                # guess (0.1 s) must be learned, and the median ignores the odd pause
+                self.frame_period.append(now - self.last_image_wall)
+            self.last_image_wall = now
+            self.watchdog_fired = None
             self.history.append((stamp, msg))
             if not self.keyframes or (stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
                     or stamp < self.keyframes[-1][0]:
@@ -336,13 +351,6 @@ class TrackerNode:
                                time.monotonic() - last)
 
     def process(self, msg):
-        now = time.monotonic()
-        if self.last_image_wall is not None:
-            # every interval, also one the watchdog fired in: a stream slower than the first guess
-            # (0.1 s) must be learned, and the median ignores the odd pause
-            self.frame_period.append(now - self.last_image_wall)
-        self.last_image_wall = now
-        self.watchdog_fired = None
         self.last_frame_id = strip_frame_id(msg.header.frame_id)
         self.counts["received"] += 1
         frame = self.to_bgr(msg)
