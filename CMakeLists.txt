@@ -121,4 +121,12 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/define_constraint_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/define_constraint.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
+  # Overload and the short soak of the whole pipeline, driven by softtrack.ros.soak (`make soak`
+  # is the hour-long one).
+  catkin_install_python(PROGRAMS test/rostest/overload_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/overload.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  add_rostest(test/rostest/soak_short.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag)
 endif()

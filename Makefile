@@ -81,3 +81,11 @@ bench-pipeline: workspace
 
 bench-distance:
 	$(PY) tools/bench_tool_distance.py
+
+# One hour of simulated video (exp5 in 250 frames, played ping-pong) through dvrk.launch at 50 Hz,
+# i.e. 30 min of wall time, with faults injected; prints the summary, writes build/soak/soak.json and
+# fails when a soak criterion does (see docs/soak.md). SOAK_ARGS e.g. "--video-minutes 10".
+.PHONY: soak
+soak: workspace
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.soak --faults \
+	  --json $(ROOT)/build/soak/soak.json $(SOAK_ARGS)

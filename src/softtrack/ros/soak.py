@@ -1,0 +1,784 @@
+"""Overload and soak of the whole ROS pipeline (dvrk.launch): `make soak`, the overload and short-soak
+rostests.
+
+    python -m softtrack.ros.soak [--scene DIR] [--rate 50] [--video-minutes 60] [--faults]
+                                 [--json OUT.json] [launch_args ...]
+
+Run inside the catkin workspace's environment (`source build/catkin_ws/devel/setup.bash`).  It
+starts dvrk.launch itself on a private master port (rviz off, no bag) and is its own stereo camera:
+the frames of a simulator scene (its scene.bag, read once into memory) are published forward then
+backward (ping-pong: the motion stays continuous) with fresh, increasing wall-clock stamps, both
+camera_infos and the tool tip's tf, at ``--rate`` Hz.  "Video time" is frames published / 25 Hz, so
+at 50 Hz an hour of video takes half an hour.  With ``--use-running-graph`` it uses the master and
+nodes already running (the rostests include dvrk.launch themselves).
+
+Measured per minute of video: latency from publishing a left image to receiving its
+ActiveConstraint (matched by stamp; median, p99), constraints and valid constraints per input frame,
+the drops counted by the tracker node and the dense cloud (/diagnostics), the RSS and CPU of every
+node process (PIDs from each node's XML-RPC getPid), ERROR/FATAL messages on /rosout and the
+load average.  At the end: the frame accounting (every published frame is answered or counted as
+dropped somewhere; the unaccounted difference is reported), memory after warm-up vs at the end,
+latency of the first vs the last window, errors, and a verdict.  Exit status 1 when a criterion
+fails (see :func:`judge`), so `make soak` is a real check.
+
+Faults (``--faults``, every ``--fault-every`` video seconds, in turn): a pause of the input (the
+tracker's watchdog must mark the constraint lost), a malformed pair (left image of the wrong size:
+the dense cloud drops it with an error), a forced re-initialization (the surgeon's switch).  Their
+error messages are expected; any other ERROR is not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
+
+VIDEO_HZ = 25.0
+LEFT_IMAGE = "/jhu_daVinci/left/image_raw"
+RIGHT_IMAGE = "/jhu_daVinci/right/image_raw"
+LEFT_INFO = "/jhu_daVinci/left/camera_info"
+RIGHT_INFO = "/jhu_daVinci/right/camera_info"
+RECT_INFO = "/jhu_daVinci/left/camera_info_rect"
+CONSTRAINT = "/softtrack/constraint"
+TRACKER_NODE = "/softtrack"
+DENSE_CLOUD_NODE = "/jhu_daVinci/dense_cloud"
+#: ERROR messages that are the expected, counted consequence of overload or of an injected fault
+EXPECTED_ERRORS = {
+    # "not synchronized": under overload the dense cloud's subscriber queues (roscpp, uncounted)
+    # lose an image now and then, and ApproximateTime pairs its partner with a neighbour's; the
+    # nodelet refuses that pair, logs and counts it
+    "overload": ("pair dropped (busy)", "pair dropped (not synchronized)"),
+    "bad_pair": ("pair dropped (image size mismatch)",),
+}
+
+
+def log(msg: str) -> None:
+    print(f"[softtrack soak] {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------- input
+@dataclass
+class Frame:
+    left: object
+    right: object
+    left_info: object
+    right_info: object
+    tf: Optional[object]  # tf2_msgs/TFMessage of the tool tip, when the scene has one
+
+
+def load_frames(bag_path: Path) -> List[Frame]:
+    """Every stereo frame of a simulator bag, in order, kept in memory (~5.5 MB a 1280x720 pair)."""
+    import rosbag
+
+    from softtrack.sim import bag as simbag
+
+    by_stamp: Dict[int, dict] = {}
+    topics = [simbag.LEFT_IMAGE, simbag.RIGHT_IMAGE, simbag.LEFT_INFO, simbag.RIGHT_INFO, simbag.TF]
+    with rosbag.Bag(str(bag_path)) as bag:
+        order = []  # left stamps in bag order; the right camera's stamps are a few ms later
+        for topic, msg, t in bag.read_messages(topics):
+            if topic == simbag.TF:
+                stamp = msg.transforms[0].header.stamp.to_nsec()
+                by_stamp.setdefault(stamp, {})["tf"] = msg
+                continue
+            if topic in (simbag.LEFT_IMAGE, simbag.LEFT_INFO):
+                stamp = msg.header.stamp.to_nsec()
+                if topic == simbag.LEFT_IMAGE:
+                    order.append(stamp)
+                by_stamp.setdefault(stamp, {})[topic] = msg
+            else:  # right side: belongs to the latest left frame
+                by_stamp.setdefault(order[-1], {})[topic] = msg
+    frames = []
+    for s in order:
+        d = by_stamp[s]
+        frames.append(Frame(d[simbag.LEFT_IMAGE], d[simbag.RIGHT_IMAGE], d[simbag.LEFT_INFO],
+                            d[simbag.RIGHT_INFO], d.get("tf")))
+    return frames
+
+
+def ping_pong(n: int, k: int) -> int:
+    """Index of the k-th published frame when n frames are played forward, backward, forward..."""
+    if n == 1:
+        return 0
+    period = 2 * (n - 1)
+    i = k % period
+    return i if i < n else period - i
+
+
+# ---------------------------------------------------------------------------------------- graph
+def node_pids(caller: str) -> Dict[str, int]:
+    """PID of every node registered with the master (except ``caller``), by XML-RPC getPid."""
+    import rosgraph
+    import xmlrpc.client
+
+    master = rosgraph.Master(caller)
+    pids = {}
+    for name in sorted(set(n for _, nodes in sum(master.getSystemState(), []) for n in nodes)):
+        if name == caller:
+            continue
+        try:
+            uri = master.lookupNode(name)
+            code, _, pid = xmlrpc.client.ServerProxy(uri).getPid(caller)
+            if code == 1:
+                pids[name] = int(pid)
+        except Exception:  # a node that is going away: not ours to judge here
+            continue
+    return pids
+
+
+def proc_rss_mb(pid: int) -> Optional[float]:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def proc_cpu_s(pid: int) -> Optional[float]:
+    """utime + stime of a process, seconds."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def diag_is(status_name: str, which: str) -> bool:
+    """The tracker node's status ("/softtrack: tracker") or the dense cloud's ("...: dense cloud")."""
+    if which == "tracker":
+        return status_name.startswith(TRACKER_NODE + ":") and status_name.endswith("tracker")
+    return status_name.endswith(which)
+
+
+def kinds(errors) -> Dict[str, int]:
+    """ERROR messages by node and the start of their text (before the first ':' of the detail)."""
+    out: Dict[str, int] = {}
+    for e in errors:
+        key = f"{e['node']}: {e['msg'].split('):')[0][:60]})"
+        out[key] = out.get(key, 0) + 1
+    return out
+
+
+def percentile(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+# ---------------------------------------------------------------------------------------- run
+@dataclass
+class Record:
+    """What was published and what came back (shared with the subscriber threads, under lock)."""
+    stamps: List[int] = field(default_factory=list)  # left stamp of every published frame, ns
+    t_pub: List[float] = field(default_factory=list)  # perf_counter just before the left image
+    fault: List[str] = field(default_factory=list)  # "" or the fault this frame carried
+    answers: Dict[int, tuple] = field(default_factory=dict)  # stamp -> (t_recv, valid, phase, ms)
+    answer_order: List[int] = field(default_factory=list)  # stamps in the order answered
+    lost_times: List[float] = field(default_factory=list)  # the watchdog's "lost" messages
+    pauses: List[tuple] = field(default_factory=list)  # (start, end) of injected input pauses
+    rect_stamps: set = field(default_factory=set)  # stamps that left the dense cloud rectified
+    diag: Dict[str, dict] = field(default_factory=dict)  # status name -> {key: value}, latest
+    diag_time: Dict[str, float] = field(default_factory=dict)
+    errors: List[tuple] = field(default_factory=list)  # (t, node, msg)
+    samples: List[dict] = field(default_factory=list)  # monitor samples
+
+
+class Soak:
+    def __init__(self, frames: List[Frame], args):
+        self.frames = frames
+        self.args = args
+        self.rec = Record()
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.pids: Dict[str, int] = {}
+        self.pid_cpu0: Dict[str, float] = {}
+        self.t0 = None
+
+    # -------------------------------------------------------------- listening
+    def subscribe(self):
+        import rospy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rosgraph_msgs.msg import Log
+        from sensor_msgs.msg import CameraInfo
+
+        from softtrack.msg import ActiveConstraint
+
+        def on_constraint(m):
+            now = time.perf_counter()
+            s = m.header.stamp.to_nsec()
+            with self.lock:
+                if m.phase == "lost":
+                    self.rec.lost_times.append(now)
+                    return
+                self.rec.answers[s] = (now, bool(m.valid), m.phase, float(m.processing_ms))
+                self.rec.answer_order.append(s)
+
+        def on_rect(m):
+            with self.lock:
+                self.rec.rect_stamps.add(m.header.stamp.to_nsec())
+
+        def on_diag(m):
+            now = time.perf_counter()
+            with self.lock:
+                for st in m.status:
+                    self.rec.diag[st.name] = {kv.key: kv.value for kv in st.values}
+                    self.rec.diag_time[st.name] = now
+
+        def on_log(m):
+            if m.level >= Log.ERROR and m.name != rospy.get_name():
+                with self.lock:
+                    self.rec.errors.append((time.perf_counter(), m.name, m.msg))
+
+        rospy.Subscriber(CONSTRAINT, ActiveConstraint, on_constraint, queue_size=500, tcp_nodelay=True)
+        rospy.Subscriber(RECT_INFO, CameraInfo, on_rect, queue_size=500, tcp_nodelay=True)
+        rospy.Subscriber("/diagnostics", DiagnosticArray, on_diag, queue_size=50)
+        # /rosout itself (every node publishes there): rostest runs no rosout node, so no /rosout_agg
+        rospy.Subscriber("/rosout", Log, on_log, queue_size=500)
+
+    def diag_values(self, which: str) -> Optional[dict]:
+        with self.lock:
+            for name, values in self.rec.diag.items():
+                if diag_is(name, which):
+                    return dict(values)
+        return None
+
+    def fresh_diagnostics(self, timeout: float = 10.0) -> tuple:
+        """The tracker's and the dense cloud's counters, published after this call began."""
+        import rospy
+
+        t = time.perf_counter()
+        deadline = time.time() + timeout
+        while time.time() < deadline and not rospy.is_shutdown():
+            with self.lock:
+                times = {w: max([v for k, v in self.rec.diag_time.items() if diag_is(k, w)], default=0.0)
+                         for w in ("tracker", "dense cloud")}
+            if min(times.values()) > t:
+                break
+            time.sleep(0.1)
+        else:
+            log("no fresh diagnostics from the tracker node and the dense cloud within "
+                f"{timeout:.0f} s; seen: {sorted(self.rec.diag)}")
+        return self.diag_values("tracker"), self.diag_values("dense cloud")
+
+    # -------------------------------------------------------------- monitoring
+    def sample(self):
+        now = time.perf_counter()
+        with self.lock:
+            published = len(self.rec.stamps)
+        row = {"t": now - self.t0, "video_s": published / VIDEO_HZ, "rss_mb": {}, "cpu_s": {},
+               "alive": {}, "load1": os.getloadavg()[0]}
+        for name, pid in self.pids.items():
+            rss = proc_rss_mb(pid)
+            row["alive"][name] = rss is not None
+            if rss is not None:
+                row["rss_mb"][name] = rss
+                row["cpu_s"][name] = proc_cpu_s(pid)
+        row["cpu_s"]["(driver)"] = proc_cpu_s(os.getpid())
+        with self.lock:
+            self.rec.samples.append(row)
+
+    def monitor_loop(self):
+        while not self.stop.wait(self.args.sample_period):
+            self.sample()
+
+    # -------------------------------------------------------------- publishing
+    def wait_for_graph(self, pubs, timeout: float = 120.0):
+        import rospy
+
+        deadline = time.time() + timeout
+        while time.time() < deadline and not rospy.is_shutdown():
+            if all(p.get_num_connections() > 0 for p in pubs) and self.tracker_subscribed():
+                return
+            time.sleep(0.5)
+        raise RuntimeError("the pipeline did not subscribe to the camera topics within "
+                           f"{timeout:.0f} s (is dvrk.launch running?)")
+
+    @staticmethod
+    def tracker_subscribed() -> bool:
+        import rosgraph
+
+        _, subs, _ = rosgraph.Master("/softtrack_soak").getSystemState()
+        return any(t == "/jhu_daVinci/left/image_rect_color" and TRACKER_NODE in nodes for t, nodes in subs)
+
+    def run(self) -> dict:
+        import rospy
+        from sensor_msgs.msg import CameraInfo, Image
+        from std_srvs.srv import Trigger
+        from tf2_msgs.msg import TFMessage
+
+        args = self.args
+        self.subscribe()
+        # Synchronous publishing (queue_size=None): a rospy queue would drop frames silently when the
+        # receiver falls behind, or release them in bursts; this way the driver never drops, is
+        # slowed by the socket instead (the input rate reached is measured), and a frame lost on
+        # the way is the receiving node's, which the accounting must see.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pub = {topic: rospy.Publisher(topic, cls, queue_size=None, tcp_nodelay=True)
+                   for topic, cls in ((LEFT_IMAGE, Image), (RIGHT_IMAGE, Image), (LEFT_INFO, CameraInfo),
+                                      (RIGHT_INFO, CameraInfo))}
+        pub_tf = rospy.Publisher("/tf", TFMessage, queue_size=8)
+        self.wait_for_graph(list(pub.values()))
+        log("pipeline subscribed; priming until the first ActiveConstraint comes back")
+        self.prime(pub, pub_tf)
+        self.pids = node_pids(rospy.get_name())
+        log("node processes: " + ", ".join(f"{n}={p}" for n, p in sorted(self.pids.items())))
+        diag0 = self.fresh_diagnostics()
+        with self.lock:  # the measured run starts here: counters are taken relative to now
+            self.rec.answers.clear()
+            self.rec.answer_order.clear()
+            self.rec.rect_stamps.clear()
+            self.rec.errors.clear()
+            self.rec.lost_times.clear()
+        self.t0 = time.perf_counter()
+        self.sample()
+        threading.Thread(target=self.monitor_loop, name="soak-monitor", daemon=True).start()
+
+        n_total = int(round(args.video_minutes * 60.0 * VIDEO_HZ))
+        fault_every = int(round(args.fault_every * VIDEO_HZ)) if args.faults else 0
+        fault_kinds = ("pause", "bad_pair", "force_reinit")
+        faults_done = {k: 0 for k in fault_kinds}
+        reinit = rospy.ServiceProxy("/softtrack/force_reinit", Trigger)
+        period = 1.0 / args.rate
+        next_t = time.perf_counter()
+        last_stamp = 0
+        last_report = time.perf_counter()
+        for k in range(n_total):
+            if rospy.is_shutdown():
+                break
+            fault = ""
+            if fault_every and k > 0 and k % fault_every == 0:
+                fault = fault_kinds[(k // fault_every - 1) % len(fault_kinds)]
+                faults_done[fault] += 1
+                if fault == "pause":  # no input for a second: the watchdog must declare the AC lost
+                    t_pause = time.perf_counter()
+                    time.sleep(args.pause_s)
+                    next_t = time.perf_counter()
+                    with self.lock:
+                        self.rec.pauses.append((t_pause, next_t))
+                elif fault == "force_reinit":
+                    try:
+                        reinit()
+                    except rospy.ServiceException as exc:
+                        log(f"force_reinit failed: {exc}")
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5:  # far behind (the driver was descheduled): do not burst to catch up
+                next_t = time.perf_counter()
+            next_t += period
+            stamp_ns = max(rospy.Time.now().to_nsec(), last_stamp + 1000)
+            last_stamp = stamp_ns
+            t_pub = self.publish(pub, pub_tf, self.frames[ping_pong(len(self.frames), k)], stamp_ns,
+                                 bad=(fault == "bad_pair"))
+            with self.lock:
+                self.rec.stamps.append(stamp_ns)
+                self.rec.t_pub.append(t_pub)
+                self.rec.fault.append(fault)
+            if time.perf_counter() - last_report > 60.0:
+                last_report = time.perf_counter()
+                self.progress(k + 1, n_total)
+        # drain: the newest frame must still be answered (nothing replaces it)
+        time.sleep(args.drain_s)
+        self.sample()
+        self.stop.set()
+        diag1 = self.fresh_diagnostics()
+        self.sample()
+        return self.summary(diag0, diag1, faults_done)
+
+    def prime(self, pub, pub_tf):
+        """Frames at 5 Hz until an ActiveConstraint comes back (subscriptions are connected and the
+        AC is defined), then a pause so that every counter is quiet when the run starts."""
+        import rospy
+
+        deadline = time.time() + 120.0
+        k = 0
+        while time.time() < deadline and not rospy.is_shutdown():
+            self.publish(pub, pub_tf, self.frames[ping_pong(len(self.frames), k)],
+                         rospy.Time.now().to_nsec())
+            k += 1
+            time.sleep(0.2)
+            with self.lock:
+                if any(a[2] != "waiting" for a in self.rec.answers.values()) and k > 10:
+                    break
+        else:
+            raise RuntimeError("no ActiveConstraint within 120 s of priming")
+        time.sleep(1.5)
+
+    def publish(self, pub, pub_tf, frame: Frame, stamp_ns: int, bad: bool = False) -> float:
+        import genpy
+        from sensor_msgs.msg import Image
+
+        stamp = genpy.Time(stamp_ns // 10 ** 9, stamp_ns % 10 ** 9)
+        right_ns = stamp_ns + 4_000_000  # as in the simulator's bags
+        right_stamp = genpy.Time(right_ns // 10 ** 9, right_ns % 10 ** 9)
+        if frame.tf is not None:
+            frame.tf.transforms[0].header.stamp = stamp
+            pub_tf.publish(frame.tf)
+        left = frame.left
+        if bad:  # a left image of another size than its camera_info: the dense cloud must drop it
+            left = Image(header=frame.left.header, height=frame.left.height // 2, width=frame.left.width,
+                         encoding=frame.left.encoding, is_bigendian=0, step=frame.left.step,
+                         data=frame.left.data[:len(frame.left.data) // 2])
+        left.header.stamp = stamp
+        frame.left_info.header.stamp = stamp
+        frame.right.header.stamp = right_stamp
+        frame.right_info.header.stamp = right_stamp
+        t_pub = time.perf_counter()
+        pub[LEFT_IMAGE].publish(left)
+        pub[LEFT_INFO].publish(frame.left_info)
+        pub[RIGHT_IMAGE].publish(frame.right)
+        pub[RIGHT_INFO].publish(frame.right_info)
+        return t_pub
+
+    def progress(self, k: int, n_total: int):
+        with self.lock:
+            lat = [(self.rec.answers[s][0] - t) * 1000.0 for s, t in
+                   zip(self.rec.stamps[-1500:], self.rec.t_pub[-1500:]) if s in self.rec.answers]
+            n_err = len(self.rec.errors)
+            rss = self.rec.samples[-1]["rss_mb"] if self.rec.samples else {}
+        log(f"{k / VIDEO_HZ / 60.0:.1f} / {n_total / VIDEO_HZ / 60.0:.1f} video min: last minute "
+            f"latency p50 {percentile(lat, 50):.1f} ms, p99 {percentile(lat, 99):.1f} ms, answered "
+            f"{len(lat)}; errors {n_err}; RSS MB "
+            + ", ".join(f"{n}={v:.0f}" for n, v in sorted(rss.items())))
+
+    # -------------------------------------------------------------- figures
+    def summary(self, diag0, diag1, faults_done) -> dict:
+        args = self.args
+        with self.lock:
+            rec = self.rec
+            stamps, t_pub, fault = list(rec.stamps), list(rec.t_pub), list(rec.fault)
+            answers = dict(rec.answers)
+            answer_order = list(rec.answer_order)
+            rect = set(rec.rect_stamps)
+            errors = list(rec.errors)
+            samples = list(rec.samples)
+            lost_times, pauses = list(rec.lost_times), list(rec.pauses)
+            diag_names = sorted(rec.diag)
+        n = len(stamps)
+        wall = (t_pub[-1] - t_pub[0]) if n > 1 else float("nan")
+        video_s = np.arange(n) / VIDEO_HZ
+        lat = np.array([(answers[s][0] - t) * 1000.0 if s in answers else np.nan
+                        for s, t in zip(stamps, t_pub)])
+        valid = np.array([bool(answers[s][1]) if s in answers else False for s in stamps])
+        answered = ~np.isnan(lat)
+
+        # per minute of video
+        rows = []
+        per_min = int(60 * VIDEO_HZ)
+        for m in range(int(math.ceil(n / per_min))):
+            sl = slice(m * per_min, min(n, (m + 1) * per_min))
+            t_lo, t_hi = t_pub[sl.start] - self.t0, t_pub[sl.stop - 1] - self.t0
+            ss = [s for s in samples if t_lo <= s["t"] <= t_hi + args.sample_period] or samples[-1:]
+            row = {"minute": m, "frames": sl.stop - sl.start,
+                   "input_hz": (sl.stop - sl.start - 1) / max(1e-9, t_hi - t_lo),
+                   "answered": int(answered[sl].sum()), "valid": int(valid[sl].sum()),
+                   "latency_p50_ms": percentile(lat[sl][answered[sl]], 50),
+                   "latency_p99_ms": percentile(lat[sl][answered[sl]], 99),
+                   "errors": sum(1 for e in errors if t_lo <= e[0] - self.t0 <= t_hi),
+                   "load1": float(np.mean([s["load1"] for s in ss])),
+                   "rss_mb": {k: round(v, 1) for k, v in ss[-1]["rss_mb"].items()}}
+            if len(ss) >= 2:
+                dt = ss[-1]["t"] - ss[0]["t"]
+                row["cpu_pct"] = {k: round(100.0 * (ss[-1]["cpu_s"][k] - ss[0]["cpu_s"][k]) / dt, 1)
+                                  for k in ss[-1]["cpu_s"] if k in ss[0]["cpu_s"] and dt > 0
+                                  and ss[-1]["cpu_s"][k] is not None and ss[0]["cpu_s"][k] is not None}
+            rows.append(row)
+
+        # windows: after warm-up, the first and the last (10 video minutes, or a third of what is left)
+        warm = min(n, int(args.warmup_minutes * 60 * VIDEO_HZ))
+        win = max(1, min(int(10 * 60 * VIDEO_HZ), (n - warm) // 3))
+        first, last = slice(warm, warm + win), slice(n - win, n)
+
+        def window(sl):
+            a = answered[sl]
+            return {"video_min": [round(sl.start / VIDEO_HZ / 60, 2), round(sl.stop / VIDEO_HZ / 60, 2)],
+                    "frames": sl.stop - sl.start, "answered": int(a.sum()), "valid": int(valid[sl].sum()),
+                    "latency_p50_ms": percentile(lat[sl][a], 50), "latency_p99_ms": percentile(lat[sl][a], 99),
+                    "latency_max_ms": float(np.nanmax(lat[sl])) if a.any() else float("nan")}
+
+        # memory: median of the samples in the first `memory_window_s` after warm-up vs the last ones
+        t_warm = (t_pub[warm] - self.t0) if warm < n else samples[-1]["t"]
+        after_warm = [s for s in samples if t_warm <= s["t"] <= t_warm + args.memory_window_s]
+        at_end = [s for s in samples if s["t"] >= samples[-1]["t"] - args.memory_window_s]
+        memory = {}
+        for name in self.pids:
+            a = [s["rss_mb"][name] for s in after_warm if name in s["rss_mb"]]
+            b = [s["rss_mb"][name] for s in at_end if name in s["rss_mb"]]
+            if a and b:
+                # the 10th percentile of each window: the dense cloud's manager holds a varying number
+                # of 2.7 MB images in flight (+-25 MB from one sample to the next); a leak raises the
+                # floor under those peaks, which this follows
+                a, b = float(np.percentile(a, 10)), float(np.percentile(b, 10))
+                memory[name] = {"after_warmup_mb": round(a, 1), "end_mb": round(b, 1),
+                                "growth_pct": round(100.0 * (b / a - 1.0), 2)}
+        dead = sorted(name for name in self.pids if not samples[-1]["alive"].get(name, False))
+
+        # accounting: every published frame is answered, or counted as dropped by a node
+        def count(d, key):
+            try:
+                return int(float(d.get(key, 0))) if d else 0
+            except ValueError:
+                return 0
+
+        tr0, dc0 = diag0
+        tr1, dc1 = diag1
+        acc = {"published": n, "answered": int(answered.sum()),
+               "dense_received_left": count(dc1, "received left images") - count(dc0, "received left images"),
+               "dense_received_right": count(dc1, "received right images") - count(dc0, "received right images"),
+               "dense_synchronized": count(dc1, "synchronized sets") - count(dc0, "synchronized sets"),
+               "dense_processed": count(dc1, "processed pairs") - count(dc0, "processed pairs"),
+               "dense_dropped": count(dc1, "dropped pairs") - count(dc0, "dropped pairs"),
+               "dense_dropped_by_reason": {k[len("dropped: "):]: count(dc1, k) - count(dc0, k)
+                                           for k in (dc1 or {}) if k.startswith("dropped: ")},
+               "rectified_out": sum(1 for s in stamps if s in rect),
+               "tracker_received": count(tr1, "received") - count(tr0, "received"),
+               "tracker_dropped": count(tr1, "dropped") - count(tr0, "dropped"),
+               "tracker_bad": (count(tr1, "bad_image") + count(tr1, "size_change")
+                               - count(tr0, "bad_image") - count(tr0, "size_change"))}
+        a = acc
+        lost_in = {  # frames lost at each stage, and how many of them that stage counted
+            # a pair is lost when either image is: the dense cloud's subscriber queues (queue_size)
+            "dense cloud subscribers (published, not received)":
+                a["published"] - min(a["dense_received_left"], a["dense_received_right"]),
+            "synchronizer (received, never synchronized)":
+                min(a["dense_received_left"], a["dense_received_right"]) - a["dense_synchronized"],
+            "dense cloud (synchronized, no rectified image)": a["dense_synchronized"] - a["rectified_out"],
+            "tracker subscriber (rectified, never reached the tracker's mailbox)":
+                a["rectified_out"] - a["tracker_received"] - a["tracker_dropped"],
+            "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
+            "tracker (processed, no constraint)": a["tracker_received"] - a["answered"],
+        }
+        counted = {
+            "dense cloud subscribers (published, not received)": 0,
+            "synchronizer (received, never synchronized)": 0,
+            # the dense cloud's drop count also holds pairs whose rectified image was published but
+            # whose matching was replaced ("busy" in the second stage): a bound, not an equality
+            "dense cloud (synchronized, no rectified image)": a["dense_dropped"],
+            "tracker subscriber (rectified, never reached the tracker's mailbox)": 0,
+            "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
+            "tracker (processed, no constraint)": a["tracker_bad"],
+        }
+        acc["lost_by_stage"] = lost_in
+        # the dense cloud's own books: every synchronized pair was processed or dropped with a reason
+        acc["dense_books_difference"] = a["dense_synchronized"] - a["dense_processed"] - (
+            a["dense_dropped"] - a["dense_dropped_by_reason"].get("inputs never synchronized", 0))
+        acc["unaccounted"] = int(sum(max(0, lost_in[k] - counted[k]) for k in lost_in))
+
+        # newest wins: constraints come in stamp order (no old frame answered after a newer one),
+        # and the last frame published is answered
+        out_of_order = sum(1 for x, y in zip(answer_order, answer_order[1:]) if y < x)
+        unexpected, expected = [], []
+        patterns = list(EXPECTED_ERRORS["overload"])
+        if faults_done.get("bad_pair"):
+            patterns += EXPECTED_ERRORS["bad_pair"]
+        for t, node, msg in errors:
+            (expected if any(p in msg for p in patterns) else unexpected).append(
+                {"t": round(t - self.t0, 2), "node": node, "msg": msg[:300]})
+        return {
+            "args": {k: v for k, v in vars(args).items() if k != "launch_args"},
+            "frames_in_scene": len(self.frames), "published": n, "video_minutes": n / VIDEO_HZ / 60.0,
+            "wall_s": wall, "input_hz": (n - 1) / wall if n > 1 else float("nan"),
+            "answered_hz": float(answered.sum()) / wall if n > 1 else float("nan"),
+            "latency_p50_ms": percentile(lat[answered], 50), "latency_p99_ms": percentile(lat[answered], 99),
+            "latency_max_ms": float(np.nanmax(lat)) if answered.any() else float("nan"),
+            "tracker_ms_p50": percentile([v[3] for v in answers.values()], 50),
+            "tracker_ms_p99": percentile([v[3] for v in answers.values()], 99),
+            "first_window": window(first), "last_window": window(last),
+            "memory": memory, "dead_nodes": dead, "pids": self.pids, "accounting": acc,
+            "answers_out_of_order": out_of_order, "last_frame_answered": bool(n and answered[-1]),
+            "faults": faults_done, "diagnostics_seen": diag_names,
+            # the watchdog's "lost" messages in an injected pause (up to 0.5 s after it), and others
+            "watchdog_lost_in_pauses": sum(1 for p in pauses if any(p[0] <= t <= p[1] + 0.5 for t in lost_times)),
+            "watchdog_lost_other": sum(1 for t in lost_times if not any(p[0] <= t <= p[1] + 0.5 for p in pauses)),
+            "errors_expected": len(expected), "errors_expected_kinds": kinds(expected),
+            "errors_unexpected": unexpected,
+            "minutes": rows,
+        }
+
+
+# ---------------------------------------------------------------------------------------- verdict
+def judge(s: dict, args) -> List[str]:
+    """The soak's criteria; each failure is one line.  Bounds are arguments (the CI version relaxes
+    them): memory growth, latency p99 and the last window against the first, no unexpected error,
+    no dead node, valid constraints in the last window, the accounting closing up."""
+    fails = []
+    for name, m in s["memory"].items():
+        # a floor of a few MB: small processes' RSS moves by allocator pages, not by leaks
+        if m["end_mb"] - m["after_warmup_mb"] > max(args.max_memory_growth / 100.0 * m["after_warmup_mb"],
+                                                    args.memory_floor_mb):
+            fails.append(f"memory of {name} grew {m['growth_pct']:+.1f} % ({m['after_warmup_mb']:.0f} -> "
+                         f"{m['end_mb']:.0f} MB), bound {args.max_memory_growth} %")
+    if s["dead_nodes"]:
+        fails.append("nodes died: " + ", ".join(s["dead_nodes"]))
+    if s["errors_unexpected"]:
+        fails.append(f"{len(s['errors_unexpected'])} unexpected ERROR messages, first: "
+                     f"{s['errors_unexpected'][0]}")
+    f, l = s["first_window"], s["last_window"]
+    if not l["answered"] or not (l["latency_p99_ms"] <= args.max_p99_ms):
+        fails.append(f"latency p99 of the last window {l['latency_p99_ms']:.0f} ms > {args.max_p99_ms} ms")
+    for q, slack in (("latency_p50_ms", args.latency_slack_ms / 2), ("latency_p99_ms", args.latency_slack_ms)):
+        if not (l[q] <= args.latency_ratio * f[q] + slack):
+            fails.append(f"{q} grew from the first window ({f[q]:.1f}) to the last ({l[q]:.1f}): more than "
+                         f"x{args.latency_ratio} + {slack:.0f} ms")
+    if f["frames"] and l["valid"] < max(1, args.min_valid_ratio * f["valid"] * l["frames"] / f["frames"]):
+        fails.append(f"valid constraints in the last window: {l['valid']} of {l['frames']} frames (first "
+                     f"window {f['valid']} of {f['frames']})")
+    acc = s["accounting"]
+    if acc["unaccounted"] > max(args.max_unaccounted, args.max_unaccounted_pct / 100.0 * acc["published"]):
+        fails.append(f"{acc['unaccounted']} of {acc['published']} frames neither answered nor counted as "
+                     f"dropped: {acc['lost_by_stage']}")
+    if abs(acc["dense_books_difference"]) > 2:
+        fails.append(f"the dense cloud's books do not close: synchronized - processed - dropped = "
+                     f"{acc['dense_books_difference']}")
+    if acc["lost_by_stage"]["tracker (processed, no constraint)"] != acc["tracker_bad"]:
+        fails.append(f"the tracker node processed {acc['tracker_received']} frames, answered {acc['answered']}"
+                     f" and counted {acc['tracker_bad']} bad")
+    if s["answers_out_of_order"]:
+        fails.append(f"{s['answers_out_of_order']} constraints came for an older frame than the previous one")
+    if not s["last_frame_answered"]:
+        fails.append("the last frame published was not answered (the newest frame must win)")
+    if s["watchdog_lost_in_pauses"] < s["faults"].get("pause", 0):
+        fails.append(f"the watchdog marked the constraint lost in {s['watchdog_lost_in_pauses']} of "
+                     f"{s['faults']['pause']} input pauses")
+    return fails
+
+
+def print_summary(s: dict, fails: List[str]) -> None:
+    f, l, acc = s["first_window"], s["last_window"], s["accounting"]
+    print(f"soak: {s['video_minutes']:.1f} min of video ({s['published']} frames of a {s['frames_in_scene']}-frame "
+          f"scene, ping-pong) in {s['wall_s'] / 60:.1f} min wall: input {s['input_hz']:.1f} Hz, constraints "
+          f"{s['answered_hz']:.1f} Hz")
+    print(f"latency, left image published -> ActiveConstraint received: median {s['latency_p50_ms']:.1f} ms, "
+          f"p99 {s['latency_p99_ms']:.1f} ms, max {s['latency_max_ms']:.1f} ms; the tracker's own time: median "
+          f"{s['tracker_ms_p50']:.1f} ms, p99 {s['tracker_ms_p99']:.1f} ms")
+    for name, w in (("first", f), ("last", l)):
+        print(f"  {name} window (video min {w['video_min'][0]}-{w['video_min'][1]}): p50 "
+              f"{w['latency_p50_ms']:.1f} ms, p99 {w['latency_p99_ms']:.1f} ms, max {w['latency_max_ms']:.1f} ms; "
+              f"answered {w['answered']} / {w['frames']}, valid {w['valid']}")
+    print("memory (RSS, 10th percentile of the samples after warm-up -> at the end):")
+    for name, m in sorted(s["memory"].items()):
+        print(f"  {name:34s} {m['after_warmup_mb']:8.1f} -> {m['end_mb']:8.1f} MB ({m['growth_pct']:+.2f} %)")
+    tot0 = sum(m["after_warmup_mb"] for m in s["memory"].values())
+    tot1 = sum(m["end_mb"] for m in s["memory"].values())
+    if tot0:
+        print(f"  {'all nodes':34s} {tot0:8.1f} -> {tot1:8.1f} MB ({100 * (tot1 / tot0 - 1):+.2f} %)")
+    print(f"frames: published {acc['published']}, answered {acc['answered']}; dense cloud: received "
+          f"{acc['dense_received_left']} left, {acc['dense_received_right']} right, synchronized {acc['dense_synchronized']}, rectified out "
+          f"{acc['rectified_out']}, dropped {acc['dense_dropped']} {acc['dense_dropped_by_reason']}; tracker: "
+          f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']}, bad {acc['tracker_bad']}")
+    for stage, k in acc["lost_by_stage"].items():
+        if k:
+            print(f"  lost in {stage}: {k}")
+    print(f"  unaccounted (neither answered nor counted as dropped): {acc['unaccounted']} "
+          f"({100.0 * acc['unaccounted'] / max(1, acc['published']):.1f} %); the dense cloud's books "
+          f"(synchronized - processed - dropped): {acc['dense_books_difference']}")
+    print(f"faults injected: {s['faults']}; input pauses the watchdog marked lost: {s['watchdog_lost_in_pauses']}; "
+          f"watchdog 'lost' messages while input came: {s['watchdog_lost_other']}; ERROR messages:"
+          f" {s['errors_expected']} expected (overload/injected), {len(s['errors_unexpected'])} unexpected; "
+          f"dead nodes: {s['dead_nodes'] or 'none'}")
+    if s["errors_expected_kinds"]:
+        print("  expected ERROR messages (logging is throttled: not one per frame): " + "; ".join(
+            f"{k} x{v}" for k, v in s["errors_expected_kinds"].items()))
+    print("verdict: " + ("PASS" if not fails else "FAIL\n  " + "\n  ".join(fails)))
+
+
+# ---------------------------------------------------------------------------------------- main
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default=str(REPO / "build" / "soak" / "exp5_250"),
+                    help="a simulator scene folder with scene.bag and polygon.json (made when missing)")
+    ap.add_argument("--scenario", default="exp5")
+    ap.add_argument("--frames", type=int, default=250, help="frames to simulate when the scene is missing")
+    ap.add_argument("--rate", type=float, default=50.0, help="input rate, Hz (video is 25 Hz)")
+    ap.add_argument("--video-minutes", type=float, default=60.0)
+    ap.add_argument("--warmup-minutes", type=float, default=5.0)
+    ap.add_argument("--faults", action="store_true", help="inject faults (pause, bad pair, force_reinit)")
+    ap.add_argument("--fault-every", type=float, default=60.0, help="video seconds between faults")
+    ap.add_argument("--pause-s", type=float, default=1.0)
+    ap.add_argument("--drain-s", type=float, default=3.0)
+    ap.add_argument("--sample-period", type=float, default=2.0, help="wall seconds between RSS samples")
+    ap.add_argument("--memory-window-s", type=float, default=60.0,
+                    help="wall seconds of samples for 'after warm-up' and 'at the end' (median)")
+    ap.add_argument("--max-memory-growth", type=float, default=5.0, help="percent")
+    ap.add_argument("--memory-floor-mb", type=float, default=3.0)
+    ap.add_argument("--max-p99-ms", type=float, default=1000.0)
+    ap.add_argument("--latency-ratio", type=float, default=1.5)
+    ap.add_argument("--latency-slack-ms", type=float, default=40.0)
+    ap.add_argument("--min-valid-ratio", type=float, default=0.5)
+    ap.add_argument("--max-unaccounted", type=int, default=5,
+                    help="frames neither answered nor counted as dropped: at most this many, or")
+    ap.add_argument("--max-unaccounted-pct", type=float, default=0.2, help="this percent of those published")
+    ap.add_argument("--json", default=None, help="write the summary and per-minute rows here")
+    ap.add_argument("--use-running-graph", action="store_true",
+                    help="use the master and dvrk.launch already running (rostests)")
+    ap.add_argument("--log", default=None, help="roslaunch output (default: next to --json, or build/soak)")
+    ap.add_argument("launch_args", nargs="*", help="more dvrk.launch arguments")
+    return ap
+
+
+def soak(args) -> tuple:
+    """Runs one soak with a ROS node already initialized; returns (summary, failures)."""
+    scene = Path(args.scene).resolve()
+    frames = load_frames(scene / "scene.bag")
+    log(f"{len(frames)} frames of {scene} in memory; {args.video_minutes} min of video at {args.rate} Hz")
+    runner = Soak(frames, args)
+    summary = runner.run()
+    fails = judge(summary, args)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=1, default=float))
+    return summary, fails
+
+
+def main(argv=None) -> int:
+    args = parser().parse_intermixed_args(argv)
+    scene = Path(args.scene).resolve()
+    ensure_scene(scene, args.scenario, args.frames)
+    procs = Processes()
+    try:
+        if not args.use_running_graph:
+            meta = json.loads((scene / "scene.json").read_text())
+            port = free_port()
+            os.environ["ROS_MASTER_URI"] = f"http://localhost:{port}"
+            log_path = Path(args.log or (Path(args.json).with_suffix(".roslaunch.log") if args.json
+                                         else REPO / "build" / "soak" / "roslaunch.log"))
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            launch = ["roslaunch", "softtrack", "dvrk.launch", f"initial_polygon:={scene / 'polygon.json'}",
+                      "rectified:=true", "rviz:=false", "respawn:=false",
+                      f"camera_frame:={meta['image_frame_ids'][0].lstrip('/')}"] + list(args.launch_args)
+            log(f"roslaunch on {os.environ['ROS_MASTER_URI']} (log {log_path})")
+            procs.start(launch, env=dict(os.environ), stdout=open(log_path, "w"), stderr=subprocess.STDOUT)
+            import rosgraph
+
+            deadline = time.time() + 60
+            while not rosgraph.is_master_online() and time.time() < deadline:
+                time.sleep(0.5)
+        import rospy
+
+        rospy.init_node("softtrack_soak", disable_signals=True)
+        summary, fails = soak(args)
+        rospy.signal_shutdown("soak over")
+    finally:
+        procs.stop_all()
+    print_summary(summary, fails)
+    return 1 if fails else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

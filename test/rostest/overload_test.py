@@ -1,0 +1,55 @@
+#!/usr/bin/python3
+# (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
+"""rostest: the whole pipeline (dvrk.launch, included by overload.test and soak_short.test) under input
+at twice the video rate, driven by softtrack.ros.soak: a simulator scene's stereo frames published
+ping-pong at 50 Hz (1280x720) with fresh stamps, camera_infos and the tool tip's tf.
+
+Asserts the soak's criteria (softtrack.ros.soak.judge) with the bounds given as the test's private
+parameters, and that the overload was real and handled: fewer constraints than inputs, the frames
+not processed counted as dropped by the tracker node (newest wins) and the dense cloud ("busy"),
+every constraint for a newer frame than the previous one, and the last frame answered."""
+import unittest
+
+import rospy
+import rostest
+
+from softtrack.ros import soak
+
+#: test parameter -> soak option; their values are in the .test files, with the reasons
+OPTIONS = ("rate", "video_minutes", "warmup_minutes", "fault_every", "memory_window_s", "max_memory_growth",
+           "memory_floor_mb", "max_p99_ms", "latency_ratio", "latency_slack_ms", "min_valid_ratio",
+           "max_unaccounted", "max_unaccounted_pct")
+
+
+class OverloadTest(unittest.TestCase):
+    def test_overload(self):
+        rospy.init_node("softtrack_soak")
+        argv = ["--scene", rospy.get_param("~scene"), "--use-running-graph"]
+        for name in OPTIONS:
+            if rospy.has_param("~" + name):
+                argv += ["--" + name.replace("_", "-"), str(rospy.get_param("~" + name))]
+        if rospy.get_param("~faults", False):
+            argv.append("--faults")
+        args = soak.parser().parse_args(argv)
+        summary, fails = soak.soak(args)
+        soak.print_summary(summary, fails)
+        self.assertEqual(fails, [], "\n".join(fails))
+
+        acc = summary["accounting"]
+        # the input really was more than the pipeline processes, and what it skipped was counted
+        self.assertGreater(summary["input_hz"], 0.8 * args.rate, "the driver did not reach its rate")
+        self.assertLess(acc["answered"], 0.9 * acc["published"], "no overload: every frame was answered")
+        self.assertGreater(acc["tracker_dropped"], 0)
+        self.assertGreater(acc["dense_dropped_by_reason"].get("busy", 0), 0)
+        # the tracker's own books: what reached its mailbox was processed or dropped, and what it
+        # processed was answered (or counted as a bad image)
+        self.assertEqual(acc["lost_by_stage"]["tracker (processed, no constraint)"], acc["tracker_bad"])
+        if args.faults:
+            self.assertGreater(sum(summary["faults"].values()), 0)
+            self.assertEqual(summary["watchdog_lost_in_pauses"], summary["faults"]["pause"])
+            self.assertEqual(acc["dense_dropped_by_reason"].get("image size mismatch", 0),
+                             summary["faults"]["bad_pair"])
+
+
+if __name__ == "__main__":
+    rostest.rosrun("softtrack", "overload", OverloadTest)
