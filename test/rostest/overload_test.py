@@ -47,8 +47,12 @@ class OverloadTest(unittest.TestCase):
         if args.faults:
             self.assertGreater(sum(summary["faults"].values()), 0)
             self.assertEqual(summary["watchdog_lost_in_pauses"], summary["faults"]["pause"])
-            self.assertEqual(acc["dense_dropped_by_reason"].get("image size mismatch", 0),
-                             summary["faults"]["bad_pair"])
+            # a malformed pair may be replaced ("busy") before it is checked: at least one is refused
+            # for what it is, and none reaches the tracker (it would count a bad image)
+            self.assertGreater(acc["dense_dropped_by_reason"].get("image size mismatch", 0), 0)
+            self.assertLessEqual(acc["dense_dropped_by_reason"].get("image size mismatch", 0),
+                                 summary["faults"]["bad_pair"])
+            self.assertEqual(acc["tracker_bad"], 0)
 
 
 if __name__ == "__main__":

@@ -698,6 +698,21 @@ def print_summary(s: dict, fails: List[str]) -> None:
     print("verdict: " + ("PASS" if not fails else "FAIL\n  " + "\n  ".join(fails)))
 
 
+def print_minutes(s: dict, every: int = 1) -> None:
+    """The per-minute rows of a summary as a markdown table (`--table SOAK.json`)."""
+    names = sorted(s["memory"])
+    short = {n: n.rsplit("/", 1)[-1] for n in names if s["memory"][n]["after_warmup_mb"] > 50}
+    print("| video min | input Hz | answered | valid | latency p50 ms | p99 ms | errors | load | "
+          + " | ".join(f"{v} MB" for v in short.values()) + " |")
+    print("|" + "---|" * (8 + len(short)))
+    for r in s["minutes"]:
+        if r["minute"] % every and r["minute"] != len(s["minutes"]) - 1:
+            continue
+        print(f"| {r['minute'] + 1} | {r['input_hz']:.1f} | {r['answered']} | {r['valid']} | "
+              f"{r['latency_p50_ms']:.1f} | {r['latency_p99_ms']:.0f} | {r['errors']} | {r['load1']:.1f} | "
+              + " | ".join(f"{r['rss_mb'].get(n, float('nan')):.0f}" for n in short) + " |")
+
+
 # ---------------------------------------------------------------------------------------- main
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -728,6 +743,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--use-running-graph", action="store_true",
                     help="use the master and dvrk.launch already running (rostests)")
     ap.add_argument("--log", default=None, help="roslaunch output (default: next to --json, or build/soak)")
+    ap.add_argument("--table", default=None, metavar="SOAK.json",
+                    help="print the summary and per-minute table of an earlier run's JSON, and exit")
+    ap.add_argument("--table-every", type=int, default=1, help="every n-th minute in --table")
     ap.add_argument("launch_args", nargs="*", help="more dvrk.launch arguments")
     return ap
 
@@ -748,6 +766,12 @@ def soak(args) -> tuple:
 
 def main(argv=None) -> int:
     args = parser().parse_intermixed_args(argv)
+    if args.table:
+        summary = json.loads(Path(args.table).read_text())
+        print_summary(summary, judge(summary, argparse.Namespace(**{**vars(args), **{
+            k: v for k, v in summary["args"].items() if k not in ("table", "table_every")}})))
+        print_minutes(summary, args.table_every)
+        return 0
     scene = Path(args.scene).resolve()
     ensure_scene(scene, args.scenario, args.frames)
     procs = Processes()
