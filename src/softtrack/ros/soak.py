@@ -54,7 +54,6 @@ RIGHT_INFO = "/jhu_daVinci/right/camera_info"
 RECT_INFO = "/jhu_daVinci/left/camera_info_rect"
 CONSTRAINT = "/softtrack/constraint"
 TRACKER_NODE = "/softtrack"
-DENSE_CLOUD_NODE = "/jhu_daVinci/dense_cloud"
 #: ERROR messages that are the expected, counted consequence of overload or of an injected fault
 EXPECTED_ERRORS = {
     # "not synchronized": under overload the dense cloud's subscriber queues (roscpp, uncounted)
