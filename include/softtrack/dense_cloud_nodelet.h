@@ -150,6 +150,9 @@ private:
   // Statistics for diagnostics.
   std::mutex stats_mutex_;
   std::array<std::atomic<uint64_t>, 4> received_{};  // per input, as onInput numbers them
+  std::array<std::atomic<uint64_t>, 4> lost_before_callback_{};  // header.seq gaps, per input
+  std::array<uint32_t, 4> last_seq_{};  // guarded by sync_mutex_
+  std::array<bool, 4> seq_seen_{};
   uint64_t synchronizer_resets_ = 0;
   std::set<std::string> noted_frame_pairs_;  // left/right camera_info frame ids logged (worker thread)
   std::atomic<uint64_t> synchronized_sets_{ 0 };

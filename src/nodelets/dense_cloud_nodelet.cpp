@@ -214,6 +214,13 @@ void DenseCloudNodelet::onInput(const boost::shared_ptr<const Message>& msg)
 {
   ++received_[Input];
   std::lock_guard<std::mutex> lock(sync_mutex_);
+  // roscpp numbers each message it publishes: a gap is messages lost before this callback (the
+  // subscriber's queue under overload), which nothing else would count
+  const uint32_t seq = msg->header.seq;
+  if (seq_seen_[Input] && seq > last_seq_[Input] && seq - last_seq_[Input] <= 100000u)
+    lost_before_callback_[Input] += seq - last_seq_[Input] - 1;
+  last_seq_[Input] = seq;
+  seq_seen_[Input] = true;
   const ros::Time stamp = msg->header.stamp;
   if (stamp < last_input_stamps_[Input])
   {
@@ -774,6 +781,10 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   status.add("received right images", static_cast<uint64_t>(received_[1]));
   status.add("received left camera_info", static_cast<uint64_t>(received_[2]));
   status.add("received right camera_info", static_cast<uint64_t>(received_[3]));
+  status.add("lost before the callback: left images", static_cast<uint64_t>(lost_before_callback_[0]));
+  status.add("lost before the callback: right images", static_cast<uint64_t>(lost_before_callback_[1]));
+  // images the synchronizer discarded without a partner (or still holds): received - sets
+  status.add("left images never paired", static_cast<uint64_t>(received_[0]) - synchronized_sets_);
   status.add("synchronizer resets (stamps went back)", synchronizer_resets_);
   status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
   status.add("subscribed", subscribed_ ? "yes" : "no");

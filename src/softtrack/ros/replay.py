@@ -167,6 +167,14 @@ def record(out: Path, gt, env, want_rviz: bool, args):
 
     rospy.Subscriber("/jhu_daVinci/left/camera_info", CameraInfo, on_image, queue_size=50,
                      tcp_nodelay=True)
+    rectified = {}
+
+    def on_rectified(m):  # published by the dense cloud with each rectified image: the split point
+        with lock:
+            rectified[m.header.stamp.to_nsec()] = time.perf_counter()
+
+    rospy.Subscriber("/jhu_daVinci/left/camera_info_rect", CameraInfo, on_rectified, queue_size=50,
+                     tcp_nodelay=True)
     rospy.Subscriber("/softtrack/constraint", ActiveConstraint, on_constraint, queue_size=200,
                      tcp_nodelay=True)
     diagnostics = {}
@@ -202,7 +210,7 @@ def record(out: Path, gt, env, want_rviz: bool, args):
     rospy.signal_shutdown("replay over")
     with lock:
         return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
-                "screenshot": shot_taken, "diagnostics": dict(diagnostics)}
+                "screenshot": shot_taken, "diagnostics": dict(diagnostics), "rectified": dict(rectified)}
 
 
 def score(out: Path, scene: Path, figures) -> int:
@@ -253,6 +261,15 @@ def print_latency(figures) -> None:
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
     print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
+    rect = figures.get("rectified", {})
+    split = [((rect[s] - figures["arrivals"][s]) * 1000.0, (t_ans - rect[s]) * 1000.0)
+             for s, (t_ans, _) in figures["answers"].items() if s in figures["arrivals"] and s in rect]
+    if split:
+        a = np.array(split)
+        print(f"  input -> rectified image (bag player, synchronizer, rectification): median "
+              f"{np.median(a[:, 0]):.1f} / p99 {np.percentile(a[:, 0], 99):.1f} ms; rectified image -> "
+              f"ActiveConstraint (tracker node): median {np.median(a[:, 1]):.1f} / p99 "
+              f"{np.percentile(a[:, 1], 99):.1f} ms")
     for name, values in sorted(figures.get("diagnostics", {}).items()):
         if "dense" in name or "tracker" in name:
             keep = {k: v for k, v in values.items() if k in (

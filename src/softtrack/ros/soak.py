@@ -548,6 +548,13 @@ class Soak:
                "rectified_out": sum(1 for s in stamps if s in rect),
                "tracker_received": count(tr1, "received") - count(tr0, "received"),
                "tracker_dropped": count(tr1, "dropped") - count(tr0, "dropped"),
+               "tracker_lost_in_transport": (count(tr1, "dropped_in_transport")
+                                             - count(tr0, "dropped_in_transport")),
+               "dense_lost_before_callback": max(
+                   count(dc1, f"lost before the callback: {side} images")
+                   - count(dc0, f"lost before the callback: {side} images") for side in ("left", "right")),
+               "dense_never_paired": (count(dc1, "left images never paired")
+                                      - count(dc0, "left images never paired")),
                "tracker_bad": (count(tr1, "bad_image") + count(tr1, "size_change")
                                - count(tr0, "bad_image") - count(tr0, "size_change"))}
         a = acc
@@ -563,13 +570,13 @@ class Soak:
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
             "tracker (processed, no constraint)": a["tracker_received"] - a["answered"],
         }
-        counted = {
-            "dense cloud subscribers (published, not received)": 0,
-            "synchronizer (received, never synchronized)": 0,
+        counted = {  # by the nodes' own counters (header.seq gaps, the synchronizer's leftovers)
+            "dense cloud subscribers (published, not received)": a["dense_lost_before_callback"],
+            "synchronizer (received, never synchronized)": a["dense_never_paired"],
             # the dense cloud's drop count also holds pairs whose rectified image was published but
             # whose matching was replaced ("busy" in the second stage): a bound, not an equality
             "dense cloud (synchronized, no rectified image)": a["dense_dropped"],
-            "tracker subscriber (rectified, never reached the tracker's mailbox)": 0,
+            "tracker subscriber (rectified, never reached the tracker's mailbox)": a["tracker_lost_in_transport"],
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
             "tracker (processed, no constraint)": a["tracker_bad"],
         }
