@@ -104,3 +104,10 @@ def test_suite_runs_simulate_track_baselines_and_evaluate(tmp_path, capsys):
     assert "| exp1 | csrt |" in text and "## Targets" in text and "Python" in text
     assert "estimated wall time at the default lengths" in text
     assert "PASS" in printed or "FAIL" in printed
+    # a rerun rewrites the suite's part and keeps what was written by hand after the marker
+    markdown.write_text(text + "\n## Faults and soak\nhand-written figures\n")
+    suite.write_markdown(markdown, summary)
+    rerun = markdown.read_text()
+    assert rerun.count(suite.SUITE_END_MARKER) == 1 and rerun.count("## Targets") == 1
+    assert rerun.endswith("## Faults and soak\nhand-written figures\n")
+

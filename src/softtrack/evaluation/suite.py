@@ -265,6 +265,10 @@ def code_version() -> str:
     return f"commit {commit}" + (" with uncommitted changes under src/" if dirty else "")
 
 
+#: the end of `softtrack suite`'s part of docs/results.md
+SUITE_END_MARKER = "<!-- end of the softtrack suite's output; what follows is kept by reruns -->"
+
+
 def write_markdown(path: Path, summary: dict) -> None:
     rows, scenarios, methods = summary["rows"], summary["scenarios"], summary["methods"]
     lines = [
@@ -331,7 +335,13 @@ def write_markdown(path: Path, summary: dict) -> None:
               "Each run's full report (every table of `softtrack evaluate`, plots) is written to"
               " `<suite out>/<scenario>/<method>/report/report.md`; they are not committed.", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    # what follows the marker is written by hand (other benchmarks' figures): kept across reruns
+    kept = ""
+    if path.exists():
+        old = path.read_text()
+        if SUITE_END_MARKER in old:
+            kept = old[old.index(SUITE_END_MARKER) + len(SUITE_END_MARKER):]
+    path.write_text("\n".join(lines) + "\n\n" + SUITE_END_MARKER + kept)
 
 
 def default_frames() -> Dict[str, int]:
