@@ -45,6 +45,9 @@ class TrackerConfig:
     # --- which pipeline ----------------------------------------------------------------------
     #: "realtime": re-initialization in a background worker; "thesis": synchronous, as published.
     mode: str = "realtime"
+    #: how much the realtime worker lowers its thread's priority (Linux nice, 0-19): template
+    #: extraction and re-initialization then take the CPU the frames leave, not the frames' share.
+    worker_nice: int = 0
     #: feature detector/descriptor for trackers, templates and re-initialization.
     detector: str = "akaze"
     #: how re-initialization turns the matched cluster into a polygon.
@@ -209,6 +212,8 @@ class TrackerConfig:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, not {self.mode!r}")
         if self.detector not in DETECTORS:
             raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, not {self.detector!r}")
+        if not 0 <= self.worker_nice <= 19:
+            raise ValueError(f"worker_nice must be in [0, 19], not {self.worker_nice}")
         if self.enhance_on not in ("color", "gray"):
             raise ValueError(f"enhance_on must be color or gray, not {self.enhance_on!r}")
         if self.feature_image not in ("edges", "gray"):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -548,6 +549,11 @@ class _Worker:
         # scikit-learn (DBSCAN) is imported here, in the background, rather than by whoever imports
         # softtrack (a node would start ~2 s later) or by the first re-initialization (late by as much)
         import sklearn.cluster  # noqa: F401
+        if cfg.worker_nice > 0:
+            try:  # Linux: a thread's nice value is its own (threading.get_native_id is its TID)
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, cfg.worker_nice))
+            except (OSError, AttributeError):
+                pass
         detector = make_detector(cfg)
         lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
