@@ -47,7 +47,7 @@ class TrackerConfig:
     mode: str = "realtime"
     #: how much the realtime worker lowers its thread's priority (Linux nice, 0-19): template
     #: extraction and re-initialization then take the CPU the frames leave, not the frames' share.
-    worker_nice: int = 0
+    worker_nice: int = 10
     #: feature detector/descriptor for trackers, templates and re-initialization.
     detector: str = "akaze"
     #: how re-initialization turns the matched cluster into a polygon.
