@@ -34,7 +34,6 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "max_trackers": 10000,
     "scene_recovery": False,
     "exits_are_not_losses": False,
-    "enhance_on": "color",
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -55,11 +54,13 @@ class TrackerConfig:
 
     # --- 1. pre-processing ----------------------------------------------------------------------
     scale: float = 0.5  #: resize factor of the input frame
-    #: what CLAHE, gamma and the Gaussian are applied to: "color" (CLAHE on Lab's L, gamma and blur on
-    #: the three channels, then gray: the thesis) or "gray" (the gray image first: one channel and no
-    #: Lab round trip, about 8x less work at 640x360 -- the Lab conversions were half of a tracked
-    #: frame's time -- for an equalized image that LK and the detectors see nearly the same).
-    enhance_on: str = "gray"
+    #: what CLAHE, gamma and the Gaussian are applied to: "color" (CLAHE on Lab's L, gamma and blur
+    #: on the three channels, then gray: the thesis, and the default), "lightness" (Lab's L only) or
+    #: "gray" (the gray image). The one-channel variants cost 1.2 / 0.7 ms instead of 2.8 ms a frame
+    #: at 640x360 (idle), but on the suite's severe-deformation scene (exp4) "gray" lost 0.15 of
+    #: mean Jaccard, twice, and the other scenes vary too much from run to run to show the
+    #: difference: not the default until a repeated suite says otherwise.
+    enhance_on: str = "color"
     clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab, or on the gray image
     clahe_tiles: int = 8  #: CLAHE tile grid (tiles x tiles)
     gamma: float = 0.5  #: gamma correction, out = in ** gamma (brightens dark tissue)
@@ -214,8 +215,8 @@ class TrackerConfig:
             raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, not {self.detector!r}")
         if not 0 <= self.worker_nice <= 19:
             raise ValueError(f"worker_nice must be in [0, 19], not {self.worker_nice}")
-        if self.enhance_on not in ("color", "gray"):
-            raise ValueError(f"enhance_on must be color or gray, not {self.enhance_on!r}")
+        if self.enhance_on not in ("color", "lightness", "gray"):
+            raise ValueError(f"enhance_on must be color, lightness or gray, not {self.enhance_on!r}")
         if self.feature_image not in ("edges", "gray"):
             raise ValueError(f"feature_image must be edges or gray, not {self.feature_image!r}")
         if self.reinit_method not in REINIT_METHODS:

@@ -60,8 +60,13 @@ def equalized_gray(bgr: np.ndarray, config: TrackerConfig) -> np.ndarray:
     """CLAHE -> gamma -> Gaussian -> histogram equalization, ending in gray: on the colour image
     (CLAHE on Lab L; ``config.enhance_on == "color"``, the thesis) or on its gray image ("gray")."""
     k = config.gaussian_ksize
-    if config.enhance_on == "gray":
-        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+    if config.enhance_on in ("gray", "lightness"):
+        if bgr.ndim == 2:
+            img = bgr
+        elif config.enhance_on == "lightness":  # Lab's L, as the thesis's CLAHE sees it
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2LAB)[:, :, 0]
+        else:
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
         img = _clahe(config.clahe_clip_limit, config.clahe_tiles).apply(img)
         img = cv2.GaussianBlur(cv2.LUT(img, _gamma_lut(config.gamma)), (k, k), 0)
         return cv2.equalizeHist(img)

@@ -76,7 +76,7 @@ class SceneMotion:
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
     def _corners(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
-        return shi_tomasi_corners(gray, self.config.scene_points, 8, mask, half_resolution=True)
+        return shi_tomasi_corners(gray, self.config.scene_points, 8, mask)
 
     def _follow(self, prev: np.ndarray, gray: np.ndarray, points: np.ndarray, ref_points: np.ndarray):
         """LK with a forward-backward check; (points, ref_points, H) or None when too few agree."""

@@ -24,13 +24,15 @@ def test_preprocess_halves_and_equalizes_a_real_frame():
 
 
 def test_gray_enhancement_is_close_to_the_thesis_colour_enhancement():
-    """The realtime preset enhances the gray image (one channel) instead of the colour image (Lab
-    CLAHE, three-channel gamma and blur): the equalized images LK tracks must nearly agree."""
+    """The one-channel enhancements (``enhance_on``) of the gray image or of Lab's L instead of the
+    colour image (Lab CLAHE, three-channel gamma and blur): the equalized images LK tracks must
+    nearly agree with the thesis's."""
     frame = tissue_image()
     thesis = preprocess(frame, TrackerConfig.preset("thesis")).gray.astype(float)
-    fast = preprocess(frame, TrackerConfig(enhance_on="gray")).gray.astype(float)
-    assert np.corrcoef(thesis.ravel(), fast.ravel())[0, 1] > 0.9
-    assert np.median(np.abs(thesis - fast)) < 20
+    for channel in ("gray", "lightness"):
+        fast = preprocess(frame, TrackerConfig(enhance_on=channel)).gray.astype(float)
+        assert np.corrcoef(thesis.ravel(), fast.ravel())[0, 1] > 0.95
+        assert np.median(np.abs(thesis - fast)) < 10
     with pytest.raises(ValueError, match="enhance_on"):
         TrackerConfig(enhance_on="lab").validate()
 
