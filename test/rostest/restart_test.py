@@ -211,7 +211,10 @@ class RestartTest(unittest.TestCase):
         self.assertTrue(back, f"points2 did not resume within {CLOUD_BACK_S} s")
         cback = s.wait(lambda: s.since(s.cpoints, back[0][0]), 20)
         self.assertTrue(cback, "constraint_points did not resume")
-        valid_again = s.wait(lambda: [t for t, m in s.since(s.constraints, back[0][0]) if m.valid], VALID_AGAIN_S)
+        # the first valid constraint after the watchdog's "lost" (not after this test's own receipt of
+        # points2: 5 MB clouds reach a Python test late on a loaded machine, and the tracker, which
+        # needs only the rectified image, may be back before that)
+        valid_again = s.wait(lambda: [t for t, m in s.since(s.constraints, lost[0]) if m.valid], VALID_AGAIN_S)
         self.assertTrue(valid_again, "no valid constraint after the manager came back")
         t_valid = valid_again[0]
         unknown_after = self.check_unknown_while_down(t_kill, t_valid, "manager killed")
