@@ -804,6 +804,9 @@ def main(argv=None) -> int:
         rospy.init_node("softtrack_soak", disable_signals=True)
         summary, fails = soak(args)
         rospy.signal_shutdown("soak over")
+    except KeyboardInterrupt:  # Ctrl-C: one line, and the pipeline this run started is stopped
+        print("softtrack soak: interrupted; no verdict", file=sys.stderr)
+        return 130
     finally:
         procs.stop_all()
     print_summary(summary, fails)
