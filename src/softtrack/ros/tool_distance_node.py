@@ -38,6 +38,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from softtrack.msg import ActiveConstraint, ToolDistance
+from softtrack.ros.periodic import start_periodic
 from softtrack.ros.tracker_node import strip_frame_id
 from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
 
@@ -120,10 +121,9 @@ class ToolDistanceNode:
         rospy.Subscriber("/softtrack/constraint", ActiveConstraint, self.on_constraint, queue_size=20)
         rospy.Subscriber("/softtrack/constraint_points", PointCloud2, self.on_cloud, queue_size=2,
                          buff_size=2 ** 24, tcp_nodelay=True)
-        # polled on the wall clock: a rospy.Timer stops with ROS time (paused bag) and ends on a
-        # jump back of it (bag --loop)
+        # polled on the wall clock (softtrack.ros.periodic: a paused or looping bag must not stop it)
         self.period = 1.0 / float(rospy.get_param("~rate", 50.0))
-        threading.Thread(target=self.poll_loop, name="tool-distance-poll", daemon=True).start()
+        start_periodic("tool distance: poll", self.period, lambda: self.update(force=False))
 
     def on_constraint(self, msg):
         with self.lock:
@@ -155,19 +155,6 @@ class ToolDistanceNode:
         rospy.logdebug("tool distance: k-d tree of %d points in %.2f ms", len(index),
                        (time.perf_counter() - t0) * 1e3)
         self.update(force=True)
-
-    def poll_loop(self):
-        next_t = time.monotonic()
-        while not rospy.is_shutdown():
-            next_t += self.period
-            time.sleep(max(0.0, next_t - time.monotonic()))
-            next_t = max(next_t, time.monotonic() - self.period)  # no burst after a stall
-            try:
-                self.update(force=False)
-            except rospy.ROSException:  # shutting down
-                return
-            except Exception as exc:  # the node must outlive anything one poll can do
-                rospy.logerr_throttle(5.0, "tool distance: update failed: %r", exc)
 
     def check_time_jump(self):
         """ROS time now; drops the constraint points when it went back: their stamps are of another

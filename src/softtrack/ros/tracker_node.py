@@ -54,6 +54,7 @@ from softtrack.geometry import PolygonError, validate_polygon
 from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
+from softtrack.ros.periodic import start_periodic
 from softtrack.srv import SetConstraint, SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
@@ -191,7 +192,7 @@ class TrackerNode:
         self.started_wall = time.monotonic()
         self.frame_period = deque(maxlen=25)
         self.watchdog_fired = None  # when it last published, while the input is stopped
-        threading.Thread(target=self.watchdog_loop, name="softtrack-watchdog", daemon=True).start()
+        start_periodic("softtrack: watchdog", 0.02, self.watchdog)
 
     def start(self):
         """The tracker itself, then the input: the services and the watchdog already run."""
@@ -202,7 +203,7 @@ class TrackerNode:
         rospy.on_shutdown(self.tracker.close)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
-        threading.Thread(target=self.diagnostics_loop, name="softtrack-diagnostics", daemon=True).start()
+        start_periodic("softtrack: diagnostics", 1.0, self.publish_diagnostics)
         self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
                                     buff_size=2 ** 24, tcp_nodelay=True)
 
@@ -322,14 +323,6 @@ class TrackerNode:
     def watchdog_timeout(self) -> float:
         period = float(np.median(self.frame_period)) if self.frame_period else 0.04
         return max(self.watchdog_min_timeout, 2.5 * period)
-
-    def watchdog_loop(self):
-        while not rospy.is_shutdown():
-            time.sleep(0.02)
-            try:
-                self.watchdog()
-            except rospy.ROSException:  # shutting down
-                return
 
     def watchdog(self):
         """Publishes an invalid ActiveConstraint (phase "lost") once the input has stopped, and
@@ -555,14 +548,6 @@ class TrackerNode:
         poly.header = out.header
         poly.polygon.points = out.polygon
         self.pub_polygon.publish(poly)
-
-    def diagnostics_loop(self):
-        while not rospy.is_shutdown():
-            time.sleep(1.0)
-            try:
-                self.publish_diagnostics()
-            except rospy.ROSException:  # shutting down
-                return
 
     def publish_diagnostics(self, _event=None):
         st = DiagnosticStatus()

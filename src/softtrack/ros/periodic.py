@@ -1,0 +1,39 @@
+"""Work on the wall clock, for the nodes' watchdogs, polls and diagnostics.
+
+A rospy.Timer follows ROS time: it stops while a bag is paused and dies with
+ROSTimeMovedBackwardsException when a bag loops, which is exactly when a watchdog must run.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import rospy
+
+
+def start_periodic(name: str, period: float, work: Callable[[], None]) -> threading.Thread:
+    """Calls ``work()`` every ``period`` wall-clock seconds in a daemon thread until ROS shuts down.
+
+    A fixed rate without bursts: after a stall the next call comes one period later, not once for
+    every missed period. ``work`` raising rospy.ROSException (shutting down) ends the thread; any
+    other exception is logged (throttled) and the thread lives on.
+    """
+
+    def loop():
+        next_t = time.monotonic()
+        while not rospy.is_shutdown():
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+            next_t = max(next_t, time.monotonic() - period)
+            try:
+                work()
+            except rospy.ROSException:
+                return
+            except Exception as exc:  # the node must outlive anything one call can do
+                rospy.logerr_throttle(5.0, "%s failed: %r", name, exc)
+
+    thread = threading.Thread(target=loop, name=name, daemon=True)
+    thread.start()
+    return thread
