@@ -86,14 +86,12 @@ def detect(detector, image: np.ndarray, mask: Optional[np.ndarray] = None,
 
 
 def shi_tomasi_corners(gray: np.ndarray, n: int, min_distance: float,
-                       mask: Optional[np.ndarray] = None, half_resolution: bool = False) -> np.ndarray:
+                       mask: Optional[np.ndarray] = None) -> np.ndarray:
     """Up to ``n`` Shi-Tomasi corners (N x 2 float32, ``gray``'s pixels) inside ``mask``.
 
     OpenCV computes the corner response over the whole image whatever the mask, which made this the
     slowest call of a frame (10-50 ms under load at 640x360): the work is cropped to the mask's
-    bounding box (plus a margin, so the response inside is unchanged).  ``half_resolution`` looks
-    for corners on a 2x smaller image (4x less work) when any well-spread corners will do, e.g. to
-    follow the whole scene: LK refines the motion, not the corner positions.
+    bounding box (plus a margin, so the response inside is unchanged).
     """
     empty = np.zeros((0, 2), np.float32)
     if n <= 0:
@@ -107,13 +105,7 @@ def shi_tomasi_corners(gray: np.ndarray, n: int, min_distance: float,
         x0, y0 = max(0, x - margin), max(0, y - margin)
         x1, y1 = min(gray.shape[1], x + w + margin), min(gray.shape[0], y + h + margin)
         gray, mask = gray[y0:y1, x0:x1], mask[y0:y1, x0:x1]
-    k = 1.0
-    if half_resolution and min(gray.shape) >= 32:
-        gray = cv2.pyrDown(gray)
-        if mask is not None:
-            mask = cv2.resize(mask, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
-        k, min_distance = 2.0, min_distance / 2.0
     c = cv2.goodFeaturesToTrack(gray, n, 0.01, min_distance, mask=mask)
     if c is None:
         return empty
-    return (c.reshape(-1, 2) * k + np.array([x0, y0], np.float32)).astype(np.float32)
+    return (c.reshape(-1, 2) + np.array([x0, y0], np.float32)).astype(np.float32)

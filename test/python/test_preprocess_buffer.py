@@ -109,7 +109,3 @@ def test_corners_cropped_to_the_mask_are_opencvs_corners():
     assert len(got) == len(expected) > 50
     assert np.allclose(np.sort(got, axis=0), np.sort(expected, axis=0))
     assert len(shi_tomasi_corners(gray, 150, 5, np.zeros_like(gray))) == 0
-    half = shi_tomasi_corners(gray, 300, 8, mask, half_resolution=True)
-    assert len(half) > 30
-    xi, yi = np.round(half).astype(int).T
-    assert (mask[np.clip(yi, 0, 359), np.clip(xi, 0, 639)] > 0).mean() > 0.9
