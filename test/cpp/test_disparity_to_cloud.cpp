@@ -81,6 +81,23 @@ double medianDisparity(const cv::Mat& disparity16, int16_t invalid, int first_co
   std::nth_element(values.begin(), values.begin() + values.size() / 2, values.end());
   return values[values.size() / 2];
 }
+/// A textured pair where right(x) = left(x + shift): a fronto-parallel plane at that disparity.
+void shiftedPair(int shift, cv::Size size, int seed, cv::Mat& left, cv::Mat& right)
+{
+  const cv::Mat wide = texture(cv::Size(size.width + shift, size.height), seed);
+  left = wide(cv::Rect(0, 0, size.width, size.height)).clone();
+  right = wide(cv::Rect(shift, 0, size.width, size.height)).clone();
+}
+
+/// Settings of the matcher tests: 32 disparities, the smallest block each algorithm does well with.
+softtrack::MatcherSettings smallRangeSettings(softtrack::MatcherSettings::Algorithm algorithm)
+{
+  softtrack::MatcherSettings settings;
+  settings.algorithm = algorithm;
+  settings.num_disparities = 32;
+  settings.block_size = algorithm == softtrack::MatcherSettings::BM ? 9 : 5;
+  return settings;
+}
 }  // namespace
 
 TEST(StereoGeometry, FromProjectionsAndChecks)
@@ -189,16 +206,11 @@ TEST(DisparityToDepth, MatchesCloudDepth)
 TEST(Matcher, RecoversAKnownShiftWithBothAlgorithms)
 {
   const int shift = 12;
-  const cv::Mat wide = texture(cv::Size(320 + shift, 240), 7);
-  const cv::Mat left = wide(cv::Rect(0, 0, 320, 240)).clone();
-  const cv::Mat right = wide(cv::Rect(shift, 0, 320, 240)).clone();  // right(x) = left(x + d)
+  cv::Mat left, right;
+  shiftedPair(shift, cv::Size(320, 240), 7, left, right);
   for (auto algorithm : { softtrack::MatcherSettings::SGBM, softtrack::MatcherSettings::BM })
   {
-    softtrack::MatcherSettings settings;
-    settings.algorithm = algorithm;
-    settings.num_disparities = 32;
-    settings.block_size = algorithm == softtrack::MatcherSettings::BM ? 9 : 5;
-    softtrack::DisparityMatcher matcher(settings);
+    softtrack::DisparityMatcher matcher(smallRangeSettings(algorithm));
     cv::Mat disparity16;
     matcher.compute(left, right, disparity16);
     double valid_fraction = 0.0;
@@ -212,16 +224,11 @@ TEST(Matcher, StripesInThreadsMatchLikeOneCall)
 {
   // the stripes see their neighbours' rows (the overlap): the result is one call's, up to the
   // few pixels where the speckle filter or the cost aggregation reached across a stripe border
-  const int shift = 10;
-  const cv::Mat wide = texture(cv::Size(320 + shift, 360), 11);
-  const cv::Mat left = wide(cv::Rect(0, 0, 320, 360)).clone();
-  const cv::Mat right = wide(cv::Rect(shift, 0, 320, 360)).clone();
+  cv::Mat left, right;
+  shiftedPair(10, cv::Size(320, 360), 11, left, right);
   for (auto algorithm : { softtrack::MatcherSettings::SGBM, softtrack::MatcherSettings::BM })
   {
-    softtrack::MatcherSettings settings;
-    settings.algorithm = algorithm;
-    settings.num_disparities = 32;
-    settings.block_size = algorithm == softtrack::MatcherSettings::BM ? 9 : 5;
+    softtrack::MatcherSettings settings = smallRangeSettings(algorithm);
     softtrack::DisparityMatcher one(settings);
     settings.threads = 3;
     softtrack::DisparityMatcher striped(settings);
