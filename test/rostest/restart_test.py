@@ -119,23 +119,20 @@ class RestartTest(unittest.TestCase):
                 out.append(polygon_jaccard(poly, truth))
         return out
 
-    def level_at(self, tool, t):
-        """The tool distance level of ``tool`` last published before wall time ``t``."""
-        msgs = [m for tt, m in self.s.since(self.s.distances, 0, t) if m.tool_frame == tool]
-        return msgs[-1].level if msgs else None
-
     def check_unknown_while_down(self, t_down, t_back, what):
-        """Tool distance UNKNOWN by t_down + WATCHDOG_S and nothing else until t_back."""
-        level = self.level_at("psm1_tool_tip", t_down + WATCHDOG_S)
-        self.assertEqual(level, UNKNOWN, f"{what}: psm1 not UNKNOWN {WATCHDOG_S} s after")
-        # (t_back: the test's arrival of the first valid constraint; the tool distance's answer to it
-        # may arrive first by a few ms on another connection)
-        later = [m for _, m in self.s.since(self.s.distances, t_down + WATCHDOG_S, t_back - 0.3)
-                 if m.level != UNKNOWN]
-        self.assertFalse(later, f"{what}: {later[0].level_name if later else ''} said while down")
+        """Tool distance UNKNOWN within WATCHDOG_S of t_down and nothing else from then until t_back;
+        the seconds from t_down to that first UNKNOWN.  (A restarted tracker may re-find the AC in
+        less than WATCHDOG_S, so the level at t_down + WATCHDOG_S may rightly be OK again.)"""
         first = [t for t, m in self.s.since(self.s.distances, t_down)
                  if m.tool_frame == "psm1_tool_tip" and m.level == UNKNOWN]
-        return (first[0] - t_down) if first else float("nan")
+        self.assertTrue(first, f"{what}: psm1 never UNKNOWN")
+        self.assertLessEqual(first[0] - t_down, WATCHDOG_S, f"{what}: psm1 not UNKNOWN {WATCHDOG_S} s after")
+        # (t_back: the test's arrival of the first valid constraint; the tool distance's messages
+        # come on another connection and may be a few ms ahead of or behind it)
+        self.assertLess(first[0], t_back + 0.3, f"{what}: psm1 UNKNOWN only after the AC was valid again")
+        later = [m for _, m in self.s.since(self.s.distances, first[0], t_back - 0.3) if m.level != UNKNOWN]
+        self.assertFalse(later, f"{what}: {later[0].level_name if later else ''} said while down")
+        return first[0] - t_down
 
     def test_restarts_restore_the_ac(self):
         s = self.s
