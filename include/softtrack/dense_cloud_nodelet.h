@@ -84,6 +84,7 @@ private:
   int sync_queue_size_ = 10;
   double sync_check_period_ = 5.0;
   int matching_nice_ = 10;
+  bool matching_idle_ = true;
   int matching_threads_ = 2;  ///< stripes matched in parallel by the matching thread's own threads
 
   // ROS interfaces.

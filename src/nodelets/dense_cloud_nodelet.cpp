@@ -3,6 +3,7 @@
 #include "softtrack/dense_cloud_nodelet.h"
 #include "softtrack/input_checks.h"
 
+#include <sched.h>
 #include <sys/resource.h>
 #include <sys/syscall.h>
 #include <unistd.h>
@@ -111,6 +112,7 @@ void DenseCloudNodelet::onInit()
   private_nh.param("sync_queue_size", sync_queue_size_, 10);
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
   private_nh.param("matching_nice", matching_nice_, 10);
+  private_nh.param("matching_idle", matching_idle_, true);
   // The matcher splits the image into ~matching_threads stripes, matched by threads that the
   // (lowered-priority) matching thread creates, so all of matching yields to the tracker. OpenCV's
   // own pool threads would not: they keep the priority of whoever started the pool, and on a
@@ -620,6 +622,14 @@ void DenseCloudNodelet::matchingLoop()
   // lets a thread lower its own priority; ~matching_nice (default 10) sets by how much.
   if (matching_nice_ > 0 && setpriority(PRIO_PROCESS, static_cast<id_t>(syscall(SYS_gettid)), matching_nice_) != 0)
     NODELET_WARN("dense cloud: could not lower the matching thread's priority");
+  // SCHED_IDLE (~matching_idle, default on): the matcher only gets CPU time that no normal thread
+  // wants, so it never delays the rectified image, the tracker or the bag player, however long a
+  // pair takes; a nice value alone still leaves it ~10 % of a contended core. The stripe threads it
+  // creates inherit the policy.
+  sched_param idle_param{};
+  idle_param.sched_priority = 0;
+  if (matching_idle_ && sched_setscheduler(0, SCHED_IDLE, &idle_param) != 0)
+    NODELET_WARN("dense cloud: could not put the matching thread in SCHED_IDLE");
   while (true)
   {
     std::unique_ptr<MatchJob> job;

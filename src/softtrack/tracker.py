@@ -625,3 +625,39 @@ class _Worker:
             if self._reinit_job is None and generation == self._generation:
                 self._reinit_done = (outcome, track, frame_at, gray_at)
                 self._reinit_running = False
+
+
+def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: float = 10.0) -> float:
+    """Runs a throwaway tracker through a short synthetic clip, re-initialization included, and
+    returns the seconds it took.
+
+    A long-running process (the ROS node) calls this before its first real frame: the first
+    frames of a fresh tracker otherwise pay for the worker's import of scikit-learn (which holds
+    the GIL for about a second while the tracking thread waits on it) and for OpenCV's first-call
+    set-ups, 30-140 ms stalls on the first second of a stream.  ``size`` is the input frame size
+    (width, height); the clip is random colour texture, so no data file is needed."""
+    t0 = time.perf_counter()
+    w, h = int(size[0]), int(size[1])
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (max(8, h // 4), max(8, (w + 40) // 4), 3), dtype=np.uint8)
+    texture = cv2.GaussianBlur(cv2.resize(texture, (w + 40, h), interpolation=cv2.INTER_CUBIC), (0, 0), 1.5)
+    frames = [np.ascontiguousarray(texture[:, k:k + w]) for k in range(0, 40, 4)]
+    polygon = np.array([[0.3 * w, 0.3 * h], [0.7 * w, 0.3 * h], [0.7 * w, 0.7 * h], [0.3 * w, 0.7 * h]])
+    tracker = Tracker(config)
+    try:
+        tracker.init(frames[0], polygon)
+        for frame in frames[1:]:
+            tracker.update(frame)
+        tracker.force_reinit()
+        k = 0
+        while not tracker.reinit_history and tracker.scene_recoveries == 0 and \
+                time.perf_counter() - t0 < timeout:
+            tracker.update(frames[k % len(frames)])
+            k += 1
+            if config.mode == "realtime":
+                time.sleep(0.01)  # the worker runs meanwhile
+    except (geometry.PolygonError, FrameError):
+        pass  # a clip this tracker cannot use still warmed up most of it
+    finally:
+        tracker.close()
+    return time.perf_counter() - t0

@@ -212,3 +212,23 @@ def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
     tr.close()  # closed, then used again: the worker comes back
     assert tr.update(seq.frames[1]).polygon is not None
     tr.close()
+
+
+def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
+    """warm_up (called by the tracker node before its first frame) goes through init, tracking and
+    a re-initialization on a synthetic clip, then stops its worker.  In a fresh interpreter, so that
+    what it imported is its doing."""
+    import subprocess
+    import sys
+
+    code = ("import sys, threading\n"
+            "from softtrack.config import TrackerConfig\n"
+            "from softtrack.tracker import warm_up\n"
+            "assert 'sklearn.cluster' not in sys.modules\n"
+            "s = warm_up(TrackerConfig(mode='realtime', scale=1.0), (320, 240))\n"
+            "t = warm_up(TrackerConfig(mode='thesis'), (320, 240))\n"
+            "print(0 < s < 10, 0 < t < 10, 'sklearn.cluster' in sys.modules,\n"
+            "      [th.name for th in threading.enumerate() if th.name == 'softtrack-reinit'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "True", "True", "[]"], out.stdout

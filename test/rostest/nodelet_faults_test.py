@@ -92,6 +92,15 @@ def cloud_msg(stamp, width, height, fields=("x", "y", "z"), point_step=16, offse
     return msg
 
 
+def thread_policy(pid, tid):
+    """The scheduling policy of a thread (field 41 of /proc/PID/task/TID/stat; None if it is gone)."""
+    try:
+        with open("/proc/%d/task/%s/stat" % (pid, tid)) as f:
+            return int(f.read().rsplit(")", 1)[1].split()[38])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 class NodeletFaultsTest(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
@@ -304,6 +313,11 @@ class NodeletFaultsTest(unittest.TestCase):
 
     def test_2_dense_cloud_unusual_but_valid_inputs(self):
         self.assertIsNotNone(self.good_cloud(30.0), "no cloud for the valid plane")
+        # the stereo matcher runs where it cannot delay the rectified image: SCHED_IDLE (5); the
+        # manager's other threads keep the normal policy (0)
+        policies = [thread_policy(self.manager_pid, tid) for tid in os.listdir("/proc/%d/task" % self.manager_pid)]
+        self.assertIn(5, policies, "no SCHED_IDLE thread in the manager: %s" % policies)
+        self.assertIn(0, policies)
         failures = []
         # Left and right camera_info (and images) with their own frame ids, as the dVRK has them:
         # accepted, the cloud in the left image's frame (leading '/' removed).

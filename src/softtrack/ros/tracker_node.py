@@ -9,7 +9,9 @@ Subscribes ``image`` (the rectified left image; in dvrk.launch the dense-cloud n
 Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...] list),
 ``~initial_polygon_scale`` (multiplies it, e.g. 0.5 for a full-resolution polygon on the
 half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name;
-``~state_dir`` (default ``$ROS_HOME/softtrack``, i.e. ``~/.ros/softtrack``) and ``~restore``.
+``~state_dir`` (default ``$ROS_HOME/softtrack``, i.e. ``~/.ros/softtrack``) and ``~restore``;
+``~warm_up`` (default true: a throwaway tracker runs a synthetic clip of ``~warm_up_size``
+before the node subscribes, so that imports and first-call set-ups do not stall the first frames).
 
 Restarts: every AC definition (service, ``~initial_polygon``) is persisted in ``~state_dir``
 (polygon, image size and the frame it was drawn on; see ac_state.py).  A node that starts in the
@@ -35,6 +37,7 @@ import gc
 import json
 import math
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -197,8 +200,12 @@ class TrackerNode:
     def start(self):
         """The tracker itself, then the input: the services and the watchdog already run."""
         global FrameError, Tracker
-        from softtrack.tracker import FrameError, Tracker
+        from softtrack.tracker import FrameError, Tracker, warm_up
 
+        if rospy.get_param("~warm_up", True):
+            # before the first real frame, not on it: see softtrack.tracker.warm_up
+            size = rospy.get_param("~warm_up_size", [640, 360])
+            rospy.loginfo("softtrack: tracker warmed up in %.2f s", warm_up(self.config, tuple(size)))
         self.tracker = Tracker(self.config)
         rospy.on_shutdown(self.tracker.close)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
@@ -574,6 +581,10 @@ def main():
     # chunk, so a descheduled helper thread stalls the whole frame (tails of 50-80 ms seen); the
     # tracker's own background worker already gives it a second core.
     cv2.setNumThreads(int(rospy.get_param("~opencv_threads", 1)))
+    # The processing thread spends its time in OpenCV calls, which release the GIL, and must take
+    # it back after each one (~20 times a frame); while another Python thread (the re-initialization
+    # worker, rospy's receivers) runs, each retake waits up to the switch interval, 5 ms by default.
+    sys.setswitchinterval(float(rospy.get_param("~gil_switch_interval", 0.001)))
     try:
         TrackerNode().start()
     except ValueError as exc:  # a bad parameter: one clear line, not a traceback
