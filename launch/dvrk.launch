@@ -37,6 +37,12 @@
        and OpenCV's own pool in the matcher's process (0 = 1 thread when matching_threads > 1) -->
   <arg name="matching_threads" default="2"/>
   <arg name="opencv_threads" default="0"/>
+  <!-- the shortest interval between two frames of one camera that ApproximateTime may assume (s):
+       0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less -->
+  <arg name="sync_lower_bound" default="0.02"/>
+  <!-- the most the four stamps of a stereo set may differ (s): the dVRK stamps its cameras apart by
+       a few ms; it must stay below one frame period, or a lost image is replaced by its neighbour -->
+  <arg name="max_stamp_difference" default="0.02"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
   <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
@@ -51,6 +57,8 @@
       <param name="downsampling_factor" value="$(arg downsampling_factor)"/>
       <param name="opencv_threads" value="$(arg opencv_threads)"/>
       <param name="matching_threads" value="$(arg matching_threads)"/>
+      <param name="inter_message_lower_bound" value="$(arg sync_lower_bound)"/>
+      <param name="max_stamp_difference" value="$(arg max_stamp_difference)"/>
     </node>
     <node pkg="nodelet" type="nodelet" name="constraint_cloud" output="screen" respawn="$(arg respawn)"
           args="load softtrack/ConstraintCloudNodelet softtrack_manager">

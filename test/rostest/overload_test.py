@@ -1,8 +1,9 @@
 #!/usr/bin/python3
 # (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
 """rostest: the whole pipeline (dvrk.launch, included by overload.test and soak_short.test) under input
-at twice the video rate, driven by softtrack.ros.soak: a simulator scene's stereo frames published
-ping-pong at 50 Hz (1280x720) with fresh stamps, camera_infos and the tool tip's tf.
+at more than twice the rate it answers at, driven by softtrack.ros.soak: a simulator scene's stereo
+frames published ping-pong at the test's rate (100 Hz in overload.test, 50 Hz in soak_short.test;
+1280x720) with fresh stamps, camera_infos and the tool tip's tf.
 
 Asserts the soak's criteria (softtrack.ros.soak.judge) with the bounds given as the test's private
 parameters, and that the overload was real and handled: fewer constraints than inputs, the frames
@@ -41,11 +42,16 @@ class OverloadTest(unittest.TestCase):
         # (on CI's two cores the stereo matcher alone cannot keep up with 50 Hz; a machine that
         # answers every frame needs a higher rate for this test to mean anything)
         self.assertLess(acc["answered"], acc["published"], "no overload: every frame was answered")
+        # overload.test asks for input at twice the rate the pipeline answers at (~min_overload)
+        overload = float(rospy.get_param("~min_overload", 0.0))
+        self.assertGreaterEqual(summary["input_hz"], overload * summary["answered_hz"],
+                                f"input not {overload}x the rate the pipeline answers at")
         self.assertGreater(acc["tracker_dropped"], 0)
         self.assertGreater(acc["dense_dropped_by_reason"].get("busy", 0), 0)
         # the tracker's own books: what reached its mailbox was processed or dropped, and what it
-        # processed was answered (or counted as a bad image)
-        self.assertEqual(acc["lost_by_stage"]["tracker (processed, no constraint)"], acc["tracker_bad"])
+        # processed was answered (or counted as a bad image); one constraint may be lost on its way
+        # to this busy driver (see soak.judge)
+        self.assertLessEqual(abs(acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]), 2)
         if args.faults:
             self.assertGreater(sum(summary["faults"].values()), 0)
             self.assertEqual(summary["watchdog_lost_in_pauses"], summary["faults"]["pause"])

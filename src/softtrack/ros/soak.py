@@ -652,7 +652,11 @@ def judge(s: dict, args) -> List[str]:
     if abs(acc["dense_books_difference"]) > 2:
         fails.append(f"the dense cloud's books do not close: synchronized - processed - dropped = "
                      f"{acc['dense_books_difference']}")
-    if acc["lost_by_stage"]["tracker (processed, no constraint)"] != acc["tracker_bad"]:
+    # a frame processed without a constraint is a bad image (counted) or unaccounted; a published
+    # constraint this driver never received (a rospy publisher queue overflowing while the driver,
+    # busy publishing at 80-100 Hz, reads late) shows here as one too
+    if abs(acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]) > \
+            max(args.max_unaccounted, args.max_unaccounted_pct / 100.0 * acc["published"]):
         fails.append(f"the tracker node processed {acc['tracker_received']} frames, answered {acc['answered']}"
                      f" and counted {acc['tracker_bad']} bad")
     if s["answers_out_of_order"]:
