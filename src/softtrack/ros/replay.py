@@ -260,7 +260,9 @@ def print_latency(figures) -> None:
           f"(wall clock): "
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
-    print(f"constraint messages: {n_out} for {n_in} input frames ({100.0 * n_out / max(1, n_in):.1f} %)")
+    extra = n_out - len(lat)  # e.g. the watchdog's "lost" once the bag is over: no input frame's stamp
+    print(f"constraint messages: {len(lat)} for {n_in} input frames ({100.0 * len(lat) / max(1, n_in):.1f} %)"
+          + (f", and {extra} for no input frame (the watchdog's)" if extra else ""))
     rect = figures.get("rectified", {})
     split = [((rect[s] - figures["arrivals"][s]) * 1000.0, (t_ans - rect[s]) * 1000.0)
              for s, (t_ans, _) in figures["answers"].items() if s in figures["arrivals"] and s in rect]
