@@ -70,6 +70,9 @@
 
   <node pkg="softtrack" type="tracker_node" name="softtrack" output="screen" respawn="$(arg respawn)">
     <remap from="image" to="/$(arg stereo_rig_name)/left/image_rect_color"/>
+    <!-- two malloc arenas instead of one per thread (up to 16 here): buffers freed in one thread's
+         arena are not reused by another's, and the node's RSS crept up 7-9 % in the hour-long soak -->
+    <env name="MALLOC_ARENA_MAX" value="2"/>
     <param name="mode" value="$(arg mode)"/>
     <!-- the tracker's input is already reduced by the dense cloud: process it as it comes -->
     <param name="scale" value="1.0"/>
@@ -82,6 +85,7 @@
   <node pkg="softtrack" type="tool_distance_node" name="softtrack_tool_distance" output="screen"
         respawn="$(arg respawn)" if="$(arg tool_distance)">
     <rosparam param="tool_frames" subst_value="true">$(arg tool_frames)</rosparam>
+    <env name="MALLOC_ARENA_MAX" value="2"/>  <!-- as for the tracker node -->
     <param name="warn_distance" value="$(arg warn_distance)"/>
     <param name="stop_distance" value="$(arg stop_distance)"/>
   </node>
