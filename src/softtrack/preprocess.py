@@ -58,7 +58,8 @@ def clahe_lab(bgr: np.ndarray, clip: float, tiles: int) -> np.ndarray:
 
 def equalized_gray(bgr: np.ndarray, config: TrackerConfig) -> np.ndarray:
     """CLAHE -> gamma -> Gaussian -> histogram equalization, ending in gray: on the colour image
-    (CLAHE on Lab L; ``config.enhance_on == "color"``, the thesis) or on its gray image ("gray")."""
+    (CLAHE on Lab L; ``config.enhance_on == "color"``, the thesis), on Lab's L alone ("lightness")
+    or on its gray image ("gray")."""
     k = config.gaussian_ksize
     if config.enhance_on in ("gray", "lightness"):
         if bgr.ndim == 2:

@@ -635,9 +635,15 @@ def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: 
     frames of a fresh tracker otherwise pay for the worker's import of scikit-learn (which holds
     the GIL for about a second while the tracking thread waits on it) and for OpenCV's first-call
     set-ups, 30-140 ms stalls on the first second of a stream.  ``size`` is the input frame size
-    (width, height); the clip is random colour texture, so no data file is needed."""
+    (width, height; ValueError unless two whole numbers >= 32); the clip is random colour texture,
+    so no data file is needed."""
+    try:
+        w, h = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"warm-up size must be [width, height], not {size!r}") from None
+    if w < 32 or h < 32:
+        raise ValueError(f"warm-up size must be at least 32x32, not {w}x{h}")
     t0 = time.perf_counter()
-    w, h = int(size[0]), int(size[1])
     rng = np.random.default_rng(0)
     texture = rng.integers(0, 256, (max(8, h // 4), max(8, (w + 40) // 4), 3), dtype=np.uint8)
     texture = cv2.GaussianBlur(cv2.resize(texture, (w + 40, h), interpolation=cv2.INTER_CUBIC), (0, 0), 1.5)

@@ -232,3 +232,13 @@ def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["True", "True", "True", "[]"], out.stdout
+
+
+@pytest.mark.parametrize("size", [640, [640], [640, 360, 3], ["a", 360], [0, 360], [-640, 360], None])
+def test_warm_up_refuses_a_bad_size_with_a_value_error(size):
+    """The node's ~warm_up_size reaches warm_up as given: a bad one is one clear ValueError (the
+    node's "bad parameter" line), not an OpenCV error from deep inside."""
+    from softtrack.tracker import warm_up
+
+    with pytest.raises(ValueError, match="warm-up size"):
+        warm_up(TrackerConfig(mode="thesis"), size)

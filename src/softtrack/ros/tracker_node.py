@@ -204,8 +204,8 @@ class TrackerNode:
 
         if rospy.get_param("~warm_up", True):
             # before the first real frame, not on it: see softtrack.tracker.warm_up
-            size = rospy.get_param("~warm_up_size", [640, 360])
-            rospy.loginfo("softtrack: tracker warmed up in %.2f s", warm_up(self.config, tuple(size)))
+            size = rospy.get_param("~warm_up_size", [640, 360])  # warm_up refuses a bad one (ValueError)
+            rospy.loginfo("softtrack: tracker warmed up in %.2f s", warm_up(self.config, size))
         self.tracker = Tracker(self.config)
         rospy.on_shutdown(self.tracker.close)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
