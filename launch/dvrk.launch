@@ -50,7 +50,11 @@
 
   <group ns="$(arg stereo_rig_name)">
     <node pkg="nodelet" type="nodelet" name="softtrack_manager" args="manager" output="screen"
-          respawn="$(arg respawn)"/>
+          respawn="$(arg respawn)">
+      <!-- as for the tracker node: the manager's callback, matcher and stripe threads each got an
+           arena, and its RSS floor crept up 3-6 % an hour with 2.7 MB images freed across threads -->
+      <env name="MALLOC_ARENA_MAX" value="2"/>
+    </node>
     <node pkg="nodelet" type="nodelet" name="dense_cloud" output="screen" respawn="$(arg respawn)"
           args="load softtrack/DenseCloudNodelet softtrack_manager">
       <param name="rectified" value="$(arg rectified)"/>
