@@ -11,26 +11,17 @@ still), and clouds again after resuming; the nodelet manager the same process th
 import threading
 import time
 import unittest
-import xmlrpc.client
 
-import rosgraph
 import rospy
 import rostest
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import SetBool
 
+from softtrack.ros.graph import node_pid
+
 RIG = "/jhu_daVinci/"
 MANAGER = RIG + "softtrack_manager"
-
-
-def pid_of(node):
-    try:
-        uri = rosgraph.Master("/bag_loop_test").lookupNode(node)
-        code, _, pid = xmlrpc.client.ServerProxy(uri).getPid("/bag_loop_test")
-        return pid if code == 1 else None
-    except (rosgraph.MasterError, OSError, xmlrpc.client.Error):
-        return None
 
 
 class BagLoopTest(unittest.TestCase):
@@ -71,7 +62,7 @@ class BagLoopTest(unittest.TestCase):
 
     def test_loop_then_pause(self):
         self.assertTrue(self.wait_for(lambda: self.clouds, 60.0), "no cloud from the bag")
-        pid = pid_of(MANAGER)
+        pid = node_pid(MANAGER)
         self.assertIsNotNone(pid, "no PID for the nodelet manager")
         # A loop: 9.6 s of bag at half rate, then the stamps start again from the bag's start.
         self.assertTrue(self.wait_for(lambda: self.loop_index() is not None, 60.0), "no loop seen in the stamps")
@@ -102,7 +93,7 @@ class BagLoopTest(unittest.TestCase):
         resumed_at = time.time()
         self.assertTrue(self.wait_for(lambda: any(c[0] > resumed_at for c in self.clouds), 20.0),
                         "no cloud after the bag resumed")
-        self.assertEqual(pid_of(MANAGER), pid, "the nodelet manager was restarted")
+        self.assertEqual(node_pid(MANAGER), pid, "the nodelet manager was restarted")
         with self.lock:
             d = self.diagnostics[-1][1]
         rospy.loginfo("bag loop: %d clouds; dense cloud: processed %s, dropped %s, synchronizer resets %s",

@@ -25,11 +25,9 @@ import os
 import threading
 import time
 import unittest
-import xmlrpc.client
 
 import numpy as np
 import rosbag
-import rosgraph
 import rospy
 import rostest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -38,6 +36,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 
 from softtrack.geometry import polygon_jaccard
 from softtrack.msg import ActiveConstraint
+from softtrack.ros.graph import node_pid
 
 RIG = "/jhu_daVinci/"
 NODES = [RIG + "softtrack_manager", RIG + "dense_cloud", RIG + "constraint_cloud", "/softtrack",
@@ -53,16 +52,6 @@ FUZZ_TOPICS = {
     RIG + "right/camera_info": 3, RIG + "points2": 2, "/softtrack/constraint": 2,
     RIG + "left/image_rect_color": 2, "/softtrack/constraint_points": 2,
 }
-
-
-def pid_of(node):
-    """The PID a node reports through its XML-RPC API (found via the master), or None."""
-    try:
-        uri = rosgraph.Master("/fuzz_pipeline_test").lookupNode(node)
-        code, _, pid = xmlrpc.client.ServerProxy(uri).getPid("/fuzz_pipeline_test")
-        return pid if code == 1 else None
-    except (rosgraph.MasterError, OSError, xmlrpc.client.Error):
-        return None
 
 
 class Fuzzer:
@@ -343,7 +332,7 @@ class FuzzPipelineTest(unittest.TestCase):
         start = rospy.Time.now().to_nsec()
         self.assertTrue(self.wait_for(lambda: self.valid_constraints_after(start), 120.0),
                         "no valid ActiveConstraint before the fuzz")
-        pids = {node: pid_of(node) for node in NODES}
+        pids = {node: node_pid(node) for node in NODES}
         self.assertTrue(all(pids.values()), "a node has no PID: %s" % pids)
 
         # ---- the fuzz, while the camera goes on ---------------------------------------------------
@@ -418,7 +407,7 @@ class FuzzPipelineTest(unittest.TestCase):
                    for i, m in after]
         self.assertGreaterEqual(float(np.median(jaccard)), 0.6,
                                 "the ACs after the fuzz miss the ground truth: Jaccard %s" % jaccard)
-        now_pids = {node: pid_of(node) for node in NODES}
+        now_pids = {node: node_pid(node) for node in NODES}
         self.assertEqual(now_pids, pids, "a node died or was restarted during the fuzz")
         for node, pid in now_pids.items():
             os.kill(pid, 0)  # raises if the process is gone

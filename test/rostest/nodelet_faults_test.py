@@ -14,10 +14,8 @@ import sys
 import threading
 import time
 import unittest
-import xmlrpc.client
 
 import numpy as np
-import rosgraph
 import rospy
 import rostest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -25,6 +23,7 @@ from geometry_msgs.msg import Point32
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 
 from softtrack.msg import ActiveConstraint
+from softtrack.ros.graph import node_pid
 
 NS = "/stereo/"
 MANAGER = "/stereo_manager"
@@ -125,7 +124,7 @@ class NodeletFaultsTest(unittest.TestCase):
                 all(p.get_num_connections() for name, p in cls.pub.items())
                 and {"dense cloud", "constraint cloud"} <= set(cls.diagnostics)):
             time.sleep(0.1)
-        cls.manager_pid = cls.pid_of(MANAGER)
+        cls.manager_pid = node_pid(MANAGER)
         cls.left, cls.right = plane_pair(640, 480)
         cls.size = (640, 480)
 
@@ -143,16 +142,6 @@ class NodeletFaultsTest(unittest.TestCase):
                 for suffix in ("dense cloud", "constraint cloud"):
                     if status.name.endswith(suffix) and "stereo/" in status.name:  # not /exact's
                         cls.diagnostics[suffix] = {kv.key: kv.value for kv in status.values}
-
-    @staticmethod
-    def pid_of(node):
-        """The PID a node reports through its XML-RPC API (found via the master)."""
-        try:
-            uri = rosgraph.Master("/nodelet_faults_test").lookupNode(node)
-        except (rosgraph.MasterError, OSError):
-            return None
-        code, _, pid = xmlrpc.client.ServerProxy(uri).getPid("/nodelet_faults_test")
-        return pid if code == 1 else None
 
     def counter(self, status, key):
         with self.lock:
@@ -203,7 +192,7 @@ class NodeletFaultsTest(unittest.TestCase):
         return self.counter(status, key)
 
     def assert_manager_alive(self, case):
-        pid = self.pid_of(MANAGER)
+        pid = node_pid(MANAGER)
         self.assertIsNotNone(pid, "%s: the nodelet manager is gone from the master" % case)
         self.assertEqual(pid, self.manager_pid, "%s: the nodelet manager was restarted" % case)
         os.kill(pid, 0)  # raises if the process is dead

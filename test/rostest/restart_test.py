@@ -20,10 +20,8 @@ import signal
 import threading
 import time
 import unittest
-import xmlrpc.client
 
 import numpy as np
-import rosgraph
 import rospy
 import rostest
 from geometry_msgs.msg import Point32, PolygonStamped
@@ -31,6 +29,7 @@ from sensor_msgs.msg import PointCloud2
 
 from softtrack.geometry import polygon_jaccard
 from softtrack.msg import ActiveConstraint, ToolDistance
+from softtrack.ros.graph import node_pid
 from softtrack.srv import SetConstraint
 from softtrack.tool_distance import UNKNOWN
 
@@ -48,19 +47,6 @@ CLOUD_BACK_S = 30.0
 VALID_AGAIN_S = 90.0
 #: frames early in the bag, before the instrument comes near the AC: where the AC is drawn
 EARLY_S = 1.0
-
-
-def node_pid(name, timeout=60.0):
-    """The PID of a node's own process, by its XML-RPC getPid (waits for it to register)."""
-    master = rosgraph.Master("/restart_test")
-    deadline = time.time() + timeout
-    while True:
-        try:
-            return xmlrpc.client.ServerProxy(master.lookupNode(name)).getPid("/restart_test")[2]
-        except (rosgraph.MasterError, OSError):
-            if time.time() > deadline:
-                raise
-            time.sleep(0.2)
 
 
 class Streams:
@@ -137,7 +123,7 @@ class RestartTest(unittest.TestCase):
     def test_restarts_restore_the_ac(self):
         s = self.s
         rospy.wait_for_service("/softtrack/set_constraint", 90)
-        tool_distance_pid = node_pid("/softtrack_tool_distance")
+        tool_distance_pid = node_pid("/softtrack_tool_distance", 60.0)
         setc = rospy.ServiceProxy("/softtrack/set_constraint", SetConstraint)
 
         # the surgeon draws the AC (the true polygon at the tracker's half resolution) on an early
@@ -166,7 +152,7 @@ class RestartTest(unittest.TestCase):
         self.assertGreaterEqual(np.mean(jac), 0.7, f"defined AC: mean Jaccard {np.mean(jac):.3f}")
 
         # 1. the tracker node dies
-        old_pid = node_pid("/softtrack")
+        old_pid = node_pid("/softtrack", 60.0)
         t_kill = time.time()
         os.kill(old_pid, signal.SIGKILL)
         t_service = None
@@ -179,7 +165,7 @@ class RestartTest(unittest.TestCase):
                 time.sleep(0.05)
         self.assertIsNotNone(t_service, "set_constraint did not come back")
         self.assertFalse(answer.success)  # a 2-vertex polygon: refused, and nothing defined
-        new_pid = node_pid("/softtrack")
+        new_pid = node_pid("/softtrack", 60.0)
         self.assertNotEqual(new_pid, old_pid)
         valid_again = s.wait(lambda: [t for t, m in s.since(s.constraints, t_kill + 0.5) if m.valid], VALID_AGAIN_S)
         self.assertTrue(valid_again, f"no valid constraint within {VALID_AGAIN_S} s of the restart")
@@ -201,7 +187,7 @@ class RestartTest(unittest.TestCase):
 
         # 2. the nodelet manager dies: no rectified image, no cloud
         t_kill = time.time()
-        os.kill(node_pid("/jhu_daVinci/softtrack_manager"), signal.SIGKILL)
+        os.kill(node_pid("/jhu_daVinci/softtrack_manager", 60.0), signal.SIGKILL)
         lost = s.wait(lambda: [t for t, m in s.since(s.constraints, t_kill + 0.2) if m.phase == "lost"], 10)
         self.assertTrue(lost, "the tracker's watchdog did not mark the constraint lost")
         back = s.wait(lambda: s.since(s.points2, t_kill + 2.0), CLOUD_BACK_S, poll=0.2)
@@ -221,8 +207,8 @@ class RestartTest(unittest.TestCase):
         self.assertLessEqual(lost[0] - t_kill, LOST_S)
 
         # nothing else died, and the restarted tracker was not restarted again
-        self.assertEqual(node_pid("/softtrack_tool_distance"), tool_distance_pid)
-        self.assertEqual(node_pid("/softtrack"), new_pid)
+        self.assertEqual(node_pid("/softtrack_tool_distance", 60.0), tool_distance_pid)
+        self.assertEqual(node_pid("/softtrack", 60.0), new_pid)
 
 
 if __name__ == "__main__":

@@ -19,9 +19,7 @@ Figures are printed."""
 import threading
 import time
 import unittest
-import xmlrpc.client
 
-import rosgraph
 import rospy
 import rostest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,6 +27,7 @@ from rosgraph_msgs.msg import Log
 from std_srvs.srv import SetBool
 
 from softtrack.msg import ActiveConstraint, ToolDistance
+from softtrack.ros.graph import node_pid
 from softtrack.tool_distance import UNKNOWN
 
 #: frames (constraints of images) from a jump to the next valid AC: a re-initialization from the
@@ -43,19 +42,6 @@ PAUSE_S = 5.0
 VALID_AGAIN_S = 60.0
 MAX_TF_WARNINGS = 5
 NODES = ("/softtrack", "/softtrack_tool_distance", "/jhu_daVinci/softtrack_manager", "/bag_player")
-
-
-def node_pid(name, timeout=60.0):
-    """The PID of a node's own process, by its XML-RPC getPid (waits for it to register)."""
-    master = rosgraph.Master("/time_jump_test")
-    deadline = time.time() + timeout
-    while True:
-        try:
-            return xmlrpc.client.ServerProxy(master.lookupNode(name)).getPid("/time_jump_test")[2]
-        except (rosgraph.MasterError, OSError):
-            if time.time() > deadline:
-                raise
-            time.sleep(0.2)
 
 
 class TimeJumpTest(unittest.TestCase):
@@ -101,7 +87,7 @@ class TimeJumpTest(unittest.TestCase):
 
     def test_loops_and_a_pause(self):
         self.assertTrue(self.wait(lambda: sum(m.valid for _, m in self.frames()) >= 5, 120), "no valid AC")
-        pids = {n: node_pid(n) for n in NODES}
+        pids = {n: node_pid(n, 60.0) for n in NODES}
 
         # two loops of the bag, each followed by a valid AC again
         def two_jumps_then_valid():

@@ -44,6 +44,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from softtrack.ros.graph import node_pids, worker_processes
 from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
@@ -118,26 +119,6 @@ def ping_pong(n: int, k: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------- graph
-def node_pids(caller: str) -> Dict[str, int]:
-    """PID of every node registered with the master (except ``caller``), by XML-RPC getPid."""
-    import rosgraph
-    import xmlrpc.client
-
-    master = rosgraph.Master(caller)
-    pids = {}
-    for name in sorted(set(n for _, nodes in sum(master.getSystemState(), []) for n in nodes)):
-        if name == caller:
-            continue
-        try:
-            uri = master.lookupNode(name)
-            code, _, pid = xmlrpc.client.ServerProxy(uri).getPid(caller)
-            if code == 1:
-                pids[name] = int(pid)
-        except Exception:  # a node that is going away: not ours to judge here
-            continue
-    return pids
-
-
 def proc_rss_mb(pid: int) -> Optional[float]:
     try:
         with open(f"/proc/{pid}/status") as f:
@@ -336,6 +317,7 @@ class Soak:
         log("pipeline subscribed; priming until the first ActiveConstraint comes back")
         self.prime(pub, pub_tf)
         self.pids = node_pids(rospy.get_name())
+        self.pids.update(worker_processes(self.pids))
         log("node processes: " + ", ".join(f"{n}={p}" for n, p in sorted(self.pids.items())))
         diag0 = self.fresh_diagnostics()
         with self.lock:  # the measured run starts here: counters are taken relative to now

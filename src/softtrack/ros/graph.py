@@ -1,0 +1,66 @@
+"""Who runs the ROS graph: the process of each node, by its XML-RPC API, and the worker processes
+softtrack's nodes started.  Tests and the soak use them to kill, watch and measure real processes."""
+
+from __future__ import annotations
+
+import time
+import xmlrpc.client
+from pathlib import Path
+from typing import Dict, Optional
+
+CALLER = "/softtrack_graph"  #: the caller id given to the master and to getPid (informational)
+
+
+def node_pid(name: str, timeout: float = 0.0) -> Optional[int]:
+    """The PID a node reports through its XML-RPC getPid (found via the master), waiting up to
+    ``timeout`` s for it to register; None when it has not by then."""
+    import rosgraph
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            uri = rosgraph.Master(CALLER).lookupNode(name)
+            code, _, pid = xmlrpc.client.ServerProxy(uri).getPid(CALLER)
+            if code == 1:
+                return int(pid)
+        except (rosgraph.MasterError, OSError, xmlrpc.client.Error):
+            pass
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.2)
+
+
+def node_pids(caller: str = CALLER) -> Dict[str, int]:
+    """PID of every node registered with the master (except ``caller``)."""
+    import rosgraph
+
+    master = rosgraph.Master(caller)
+    pids = {}
+    for name in sorted(set(n for _, nodes in sum(master.getSystemState(), []) for n in nodes)):
+        if name == caller:
+            continue
+        pid = node_pid(name)
+        if pid is not None:  # None: a node going away, not ours to judge here
+            pids[name] = pid
+    return pids
+
+
+def worker_processes(pids: Dict[str, int]) -> Dict[str, int]:
+    """The softtrack worker processes (``python -m softtrack.worker_process``) these nodes started,
+    by ``<node>/worker_process``: their memory is watched as the nodes' is."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"softtrack.worker_process" not in cmdline:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        for name, pid in pids.items():
+            if pid == ppid:
+                out[f"{name}/worker_process"] = int(entry.name)
+    return out
