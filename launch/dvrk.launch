@@ -18,8 +18,6 @@
   <!-- the cloud, the rectified image and so the tracker work at 1/downsampling_factor resolution -->
   <arg name="downsampling_factor" default="2"/>
   <arg name="mode" default="realtime"/>
-  <!-- realtime mode: re-initialization in a process of its own (false: a thread of the node's) -->
-  <arg name="worker_process" default="true"/>
   <!-- rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/') -->
   <arg name="camera_frame" default="left_frame"/>
   <arg name="rviz_args" default=""/>
@@ -80,7 +78,6 @@
          arena are not reused by another's, and the node's RSS crept up 7-9 % in the hour-long soak -->
     <env name="MALLOC_ARENA_MAX" value="2"/>
     <param name="mode" value="$(arg mode)"/>
-    <param name="worker_process" value="$(arg worker_process)"/>
     <!-- the tracker's input is already reduced by the dense cloud: process it as it comes -->
     <param name="scale" value="1.0"/>
     <param name="initial_polygon" value="$(arg initial_polygon)"/>

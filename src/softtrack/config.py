@@ -47,10 +47,6 @@ class TrackerConfig:
     #: how much the realtime worker lowers its thread's priority (Linux nice, 0-19): template
     #: extraction and re-initialization then take the CPU the frames leave, not the frames' share.
     worker_nice: int = 10
-    #: the realtime worker in a process of its own (true) or a thread of the tracker's: in a
-    #: thread it shares the interpreter lock, and tracking frames took 2-3x their CPU time in wall
-    #: time while it re-initialized (see softtrack.worker_process).
-    worker_process: bool = True
     #: feature detector/descriptor for trackers, templates and re-initialization.
     detector: str = "akaze"
     #: how re-initialization turns the matched cluster into a polygon.

@@ -16,7 +16,6 @@ The buffer is not thread-safe: the tracker mutates it from one thread only.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
@@ -42,12 +41,6 @@ class Template:
     @property
     def n_features(self) -> int:
         return len(self.features)
-
-
-def renumbered(template: Template) -> Template:
-    """The same template under a new id: one made in another process (the realtime worker's)
-    numbered it with that process's counter, which may clash with this one's."""
-    return dataclasses.replace(template, id=next(_ids))
 
 
 def make_template(features: FeatureSet, polygon: np.ndarray, frame: int, source: str,

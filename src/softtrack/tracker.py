@@ -141,11 +141,8 @@ class Tracker:
         check_frame(frame)
         size = (frame.shape[1], frame.shape[0])
         poly_in = geometry.validate_polygon(polygon, size)
-        worker, self._worker = self._worker, None
+        self.close()
         self.__init__(self.config)
-        if worker is not None:  # kept, not restarted (a worker process takes a second to start)
-            worker.reset()
-            self._worker = worker
         p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
         mask = geometry.polygon_mask(poly, p.gray.shape)
@@ -162,8 +159,8 @@ class Tracker:
         self._prev = p
         self._phase = INIT
         self._size, self._frame = size, 0  # only now: a refused init leaves the tracker un-initialized
-        if self.config.mode == "realtime" and self._worker is None:
-            self._worker = _make_worker(self.config)
+        if self.config.mode == "realtime":
+            self._worker = _Worker(self.config)
         return self._result(t0, claim=True)
 
     def update(self, frame: np.ndarray) -> TrackResult:
@@ -221,7 +218,7 @@ class Tracker:
 
     def _update_realtime(self, p: Processed, t0: float) -> TrackResult:
         if self._worker is None:  # closed (e.g. at shutdown) and used again
-            self._worker = _make_worker(self.config)
+            self._worker = _Worker(self.config)
         w = self._worker
         if self._phase == REINIT:
             w.log_frame(self._frame, p.gray)
@@ -478,23 +475,16 @@ class _Worker:
 
     Work is handed over as "latest wins" slots (a stale request is replaced, never queued), and
     results are picked up by the tracker's thread, which alone mutates the model buffer.
-
-    ``deliver`` (used inside a worker process, see :mod:`softtrack.worker_process`) receives the
-    results instead of the slots: ``deliver("reinit", generation, result)`` and
-    ``deliver("template", epoch, (template, live))``; the generation and epoch then come from the
-    caller, which drops what it no longer wants.
     """
 
-    def __init__(self, config: TrackerConfig, deliver=None):
+    def __init__(self, config: TrackerConfig):
         self.config = config
-        self._deliver = deliver
         self._cv = threading.Condition()
         self._reinit_job = None
         self._template_job = None
         self._reinit_running = False
         self._reinit_done = None
         self._generation = 0  # results of an older generation are stale
-        self._epoch = 0  # templates of an older epoch (before a reset) are stale
         self._templates_done = []
         self._log: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=_MAX_LOG)
         self._stopped = False
@@ -502,35 +492,27 @@ class _Worker:
         self._thread.start()
 
     # -- called from the tracker's thread
-    def submit_reinit(self, frame, p, templates, area, generation=None):
+    def submit_reinit(self, frame, p, templates, area):
         with self._cv:
             self._log.clear()
             self._log.append((frame, p.gray))
-            self._generation = self._generation + 1 if generation is None else generation
+            self._generation += 1
             self._reinit_job = (frame, p, list(templates), area, self._generation)
             self._reinit_running = True
             self._cv.notify()
 
-    def cancel_reinit(self, generation=None):
+    def cancel_reinit(self):
         """Drops the pending and the running re-initialization (the AC was found otherwise)."""
         with self._cv:
-            self._generation = self._generation + 1 if generation is None else generation
+            self._generation += 1
             self._reinit_job = None
             self._reinit_done = None
             self._reinit_running = False
             self._log.clear()
 
-    def reset(self, generation=None, epoch=None):
-        """Forgets all work and results, for a tracker init()-ed anew on another AC."""
-        self.cancel_reinit(generation)
-        with self._cv:
-            self._epoch = self._epoch + 1 if epoch is None else epoch
-            self._template_job = None
-            self._templates_done = []
-
     def submit_template(self, frame, p, polygon, live):
         with self._cv:
-            self._template_job = (frame, p, polygon, live, self._epoch)
+            self._template_job = (frame, p, polygon, live)
             self._cv.notify()
 
     def log_frame(self, frame, gray):
@@ -591,19 +573,16 @@ class _Worker:
                 if kind == "reinit":
                     self._do_reinit(job, detector, lk)
                 else:
-                    frame, p, polygon, live, epoch = job
+                    frame, p, polygon, live = job
                     t = template_from_frame(detector, p, polygon, frame, cfg)
                     if t is not None:
                         with self._cv:
-                            if epoch == self._epoch:
-                                if self._deliver is not None:
-                                    self._deliver("template", epoch, (t, live))
-                                else:
-                                    self._templates_done.append((t, live))
+                            self._templates_done.append((t, live))
             except Exception as exc:  # a worker must never die silently: report as a failed reinit
                 if kind == "reinit" and job[-1] == self._generation:
                     with self._cv:
-                        self._finish_reinit(job[-1], (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None))
+                        self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
+                        self._reinit_running = self._reinit_job is not None
 
     def _do_reinit(self, job, detector, lk):
         t0 = time.perf_counter()
@@ -644,24 +623,8 @@ class _Worker:
         with self._cv:
             # a newer request, or a cancel, supersedes this result
             if self._reinit_job is None and generation == self._generation:
-                self._finish_reinit(generation, (outcome, track, frame_at, gray_at))
-
-    def _finish_reinit(self, generation, done):
-        """Hands a re-initialization's result over (the caller holds the lock)."""
-        self._reinit_running = self._reinit_job is not None
-        if self._deliver is not None:
-            self._deliver("reinit", generation, done)
-        else:
-            self._reinit_done = done
-
-
-def _make_worker(config: TrackerConfig):
-    """The realtime worker: a thread, or a process of its own (``worker_process``)."""
-    if not config.worker_process:
-        return _Worker(config)
-    # imported here: the worker process imports this module
-    from softtrack import worker_process
-    return worker_process.obtain(config)
+                self._reinit_done = (outcome, track, frame_at, gray_at)
+                self._reinit_running = False
 
 
 def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: float = 10.0) -> float:
@@ -671,10 +634,9 @@ def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: 
     A long-running process (the ROS node) calls this before its first real frame: the first
     frames of a fresh tracker otherwise pay for the worker's import of scikit-learn (which holds
     the GIL for about a second while the tracking thread waits on it) and for OpenCV's first-call
-    set-ups, 30-140 ms stalls on the first second of a stream.  A worker process
-    (``worker_process``) warms up by itself and is not stopped but parked: the next tracker of this
-    process takes it.  ``size`` is the input frame size (width, height; ValueError unless two whole
-    numbers >= 32); the clip is random colour texture, so no data file is needed."""
+    set-ups, 30-140 ms stalls on the first second of a stream.  ``size`` is the input frame size
+    (width, height; ValueError unless two whole numbers >= 32); the clip is random colour texture,
+    so no data file is needed."""
     try:
         w, h = (int(v) for v in size)
     except (TypeError, ValueError):
@@ -694,11 +656,8 @@ def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: 
             tracker.update(frame)
         tracker.force_reinit()
         k = 0
-        # a worker process warms up on its own (its imports hold no lock of this process): a clip's
-        # worth of re-initializing frames here is enough, and the node subscribes a second sooner
-        in_process = config.mode == "realtime" and not config.worker_process
         while not tracker.reinit_history and tracker.scene_recoveries == 0 and \
-                time.perf_counter() - t0 < timeout and (in_process or k < len(frames)):
+                time.perf_counter() - t0 < timeout:
             tracker.update(frames[k % len(frames)])
             k += 1
             if config.mode == "realtime":
@@ -706,11 +665,5 @@ def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: 
     except (geometry.PolygonError, FrameError):
         pass  # a clip this tracker cannot use still warmed up most of it
     finally:
-        worker, tracker._worker = tracker._worker, None
         tracker.close()
-        if isinstance(worker, _Worker):
-            worker.stop()
-        elif worker is not None:  # a warm worker process: the next tracker takes it
-            from softtrack import worker_process
-            worker_process.park(worker)
     return time.perf_counter() - t0

@@ -214,38 +214,24 @@ def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
     tr.close()
 
 
-def test_warm_up_leaves_a_warm_worker_and_no_thread_behind():
+def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
     """warm_up (called by the tracker node before its first frame) goes through init, tracking and
-    a re-initialization on a synthetic clip.  In a fresh interpreter, so that what it imported is
-    its doing: with a worker process, scikit-learn stays out of this process, the worker is
-    parked for the next tracker, and closing that tracker ends it; with a worker thread, the
-    thread imports scikit-learn here and is stopped."""
+    a re-initialization on a synthetic clip, then stops its worker.  In a fresh interpreter, so that
+    what it imported is its doing."""
     import subprocess
     import sys
 
-    code = ("import os, sys, threading, time\n"
+    code = ("import sys, threading\n"
             "from softtrack.config import TrackerConfig\n"
             "from softtrack.tracker import warm_up\n"
-            "from softtrack import worker_process\n"
-            "cfg = TrackerConfig(mode='realtime', scale=1.0)\n"
-            "s = warm_up(cfg, (320, 240))\n"
-            "print(0 < s < 10, 'sklearn.cluster' in sys.modules, len(worker_process._spare))\n"
-            "w = worker_process._spare[0]\n"
-            "pid = w.pid\n"
-            "taken = worker_process.obtain(cfg)  # what the next Tracker.init does\n"
-            "print(taken is w, len(worker_process._spare))\n"
-            "taken.stop()\n"
-            "time.sleep(1.5)\n"
-            "print(os.path.exists(f'/proc/{pid}'), [th.name for th in threading.enumerate()\n"
-            "      if th.name.startswith('softtrack-reinit')])\n"
-            "t = warm_up(TrackerConfig(mode='realtime', worker_process=False), (320, 240))\n"
-            "u = warm_up(TrackerConfig(mode='thesis'), (320, 240))\n"
-            "print(0 < t < 10, 0 < u < 10, 'sklearn.cluster' in sys.modules, len(worker_process._spare),\n"
-            "      [th.name for th in threading.enumerate() if th.name.startswith('softtrack-reinit')])\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=90)
+            "assert 'sklearn.cluster' not in sys.modules\n"
+            "s = warm_up(TrackerConfig(mode='realtime', scale=1.0), (320, 240))\n"
+            "t = warm_up(TrackerConfig(mode='thesis'), (320, 240))\n"
+            "print(0 < s < 10, 0 < t < 10, 'sklearn.cluster' in sys.modules,\n"
+            "      [th.name for th in threading.enumerate() if th.name == 'softtrack-reinit'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["True", "False", "1", "True", "0", "False", "[]",
-                                  "True", "True", "True", "0", "[]"], out.stdout
+    assert out.stdout.split() == ["True", "True", "True", "[]"], out.stdout
 
 
 @pytest.mark.parametrize("size", [640, [640], [640, 360, 3], ["a", 360], [0, 360], [-640, 360], None])

@@ -1,11 +1,10 @@
-"""Who runs the ROS graph: the process of each node, by its XML-RPC API, and the worker processes
-softtrack's nodes started.  Tests and the soak use them to kill, watch and measure real processes."""
+"""Who runs the ROS graph: the process of each node, by its XML-RPC API.  The rostests and the soak
+use it to kill, watch and measure the real processes."""
 
 from __future__ import annotations
 
 import time
 import xmlrpc.client
-from pathlib import Path
 from typing import Dict, Optional
 
 CALLER = "/softtrack_graph"  #: the caller id given to the master and to getPid (informational)
@@ -44,23 +43,3 @@ def node_pids(caller: str = CALLER) -> Dict[str, int]:
             pids[name] = pid
     return pids
 
-
-def worker_processes(pids: Dict[str, int]) -> Dict[str, int]:
-    """The softtrack worker processes (``python -m softtrack.worker_process``) these nodes started,
-    by ``<node>/worker_process``: their memory is watched as the nodes' is."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"softtrack.worker_process" not in cmdline:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        for name, pid in pids.items():
-            if pid == ppid:
-                out[f"{name}/worker_process"] = int(entry.name)
-    return out

@@ -44,7 +44,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from softtrack.ros.graph import node_pids, worker_processes
+from softtrack.ros.graph import node_pids
 from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
@@ -317,7 +317,6 @@ class Soak:
         log("pipeline subscribed; priming until the first ActiveConstraint comes back")
         self.prime(pub, pub_tf)
         self.pids = node_pids(rospy.get_name())
-        self.pids.update(worker_processes(self.pids))
         log("node processes: " + ", ".join(f"{n}={p}" for n, p in sorted(self.pids.items())))
         diag0 = self.fresh_diagnostics()
         with self.lock:  # the measured run starts here: counters are taken relative to now
