@@ -6,9 +6,10 @@ ROSTimeMovedBackwardsException when a bag loops, which is exactly when a watchdo
 
 from __future__ import annotations
 
+import ctypes
 import threading
 import time
-from typing import Callable
+from typing import Callable, Optional
 
 import rospy
 
@@ -37,3 +38,27 @@ def start_periodic(name: str, period: float, work: Callable[[], None]) -> thread
     thread = threading.Thread(target=loop, name=name, daemon=True)
     thread.start()
     return thread
+
+
+def start_heap_trim(period) -> Optional[threading.Thread]:
+    """Gives freed heap memory back to the system every ``period`` wall-clock seconds (glibc's
+    ``malloc_trim(0)``; None when ``period`` <= 0 or the C library is not glibc).
+
+    A Python node frees and allocates frame-sized buffers all the time; glibc keeps what was freed
+    inside its heaps for reuse, and which pages stay resident drifts with the order of the
+    allocations: in the hour-long soaks the nodes' RSS floor rose 1-9 % in steps, run to run, with
+    nothing left alive to account for it.  The call runs without the GIL (ctypes) and takes a few
+    milliseconds at most.  ValueError when ``period`` is not a number (a node's bad parameter).
+    """
+    try:
+        period = float(period)
+    except (TypeError, ValueError):
+        raise ValueError(f"heap_trim_period must be a number of seconds, not {period!r}") from None
+    if period <= 0:
+        return None
+    try:
+        trim = ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return start_periodic("heap trim", period, lambda: trim(0))

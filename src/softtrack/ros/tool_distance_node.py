@@ -11,7 +11,8 @@ simulator bags), ``~warn_distance`` and ``~stop_distance`` (m), ``~max_age`` (s:
 constraint is UNKNOWN), ``~instrument_radius``/``~instrument_length`` (m: the instrument's own points
 around its shaft, along the tip frame's -z axis, are left out), ``~max_points`` (a denser constraint
 cloud is thinned to this many points before the k-d tree is built), ``~rate`` (Hz),
-``~watchdog_periods``/``~watchdog_min_timeout`` (see below).
+``~watchdog_periods``/``~watchdog_min_timeout`` (see below), ``~heap_trim_period`` (s, as the
+tracker node's).
 
 Never stale: besides an invalid or old constraint, every tip is UNKNOWN when the constraint or its
 points stop coming: no message for ``~watchdog_periods`` (2) of their usual periods, at least
@@ -38,7 +39,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from softtrack.msg import ActiveConstraint, ToolDistance
-from softtrack.ros.periodic import start_periodic
+from softtrack.ros.periodic import start_heap_trim, start_periodic
 from softtrack.ros.tracker_node import strip_frame_id
 from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
 
@@ -267,6 +268,7 @@ def main():
     rospy.init_node("softtrack_tool_distance")
     try:
         ToolDistanceNode()
+        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))
     except ValueError as exc:
         rospy.logfatal("softtrack tool distance: bad parameter: %s", exc)
         raise SystemExit(2)

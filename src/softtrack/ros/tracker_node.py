@@ -11,7 +11,9 @@ Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...]
 half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name;
 ``~state_dir`` (default ``$ROS_HOME/softtrack``, i.e. ``~/.ros/softtrack``) and ``~restore``;
 ``~warm_up`` (default true: a throwaway tracker runs a synthetic clip of ``~warm_up_size``
-before the node subscribes, so that imports and first-call set-ups do not stall the first frames).
+before the node subscribes, so that imports and first-call set-ups do not stall the first frames);
+``~heap_trim_period`` (s, default 10, 0 = never: freed heap memory is given back to the system at
+this period, see softtrack.ros.periodic.start_heap_trim).
 
 Restarts: every AC definition (service, ``~initial_polygon``) is persisted in ``~state_dir``
 (polygon, image size and the frame it was drawn on; see ac_state.py).  A node that starts in the
@@ -57,7 +59,7 @@ from softtrack.geometry import PolygonError, validate_polygon
 from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
-from softtrack.ros.periodic import start_periodic
+from softtrack.ros.periodic import start_heap_trim, start_periodic
 from softtrack.srv import SetConstraint, SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
@@ -211,6 +213,7 @@ class TrackerNode:
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
         start_periodic("softtrack: diagnostics", 1.0, self.publish_diagnostics)
+        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))
         self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
                                     buff_size=2 ** 24, tcp_nodelay=True)
 
