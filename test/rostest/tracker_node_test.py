@@ -3,6 +3,7 @@
 """rostest of the tracker node (tracker_node.test): a real in-vivo frame under a known motion is
 published as the rectified left image (640x360, dVRK-style frame id with a leading '/'); every
 ActiveConstraint is checked against the true polygon; then the services and malformed images."""
+import subprocess
 import threading
 import time
 import unittest
@@ -175,6 +176,19 @@ class TrackerNodeTest(unittest.TestCase):
         self.assertTrue(later, "no ActiveConstraint after the input stopped")
         self.assertTrue(all(not m.valid for m in later))
         self.assertIn("lost", [m.phase for m in later])
+
+    def test_5_a_bad_parameter_is_one_fatal_line_and_exit_code_2(self):
+        """A second tracker node on this master, started as a user would with a bad parameter."""
+        for param, value in (("opencv_threads", "many"), ("gil_switch_interval", "0"),
+                             ("heap_trim_period", "soon"), ("warm_up_size", "[0, 1]")):
+            out = subprocess.run(["rosrun", "softtrack", "tracker_node", "__name:=softtrack_bad_param",
+                                  f"_{param}:={value}"], capture_output=True, text=True, timeout=60)
+            text = out.stdout + out.stderr
+            self.assertEqual(out.returncode, 2, text)
+            self.assertNotIn("Traceback", text)
+            fatal = [line for line in text.splitlines() if "FATAL" in line]
+            self.assertEqual(len(fatal), 1, text)
+            self.assertIn("bad parameter", fatal[0])
 
 
 if __name__ == "__main__":

@@ -140,6 +140,35 @@ def proc_cpu_s(pid: int) -> Optional[float]:
         return None
 
 
+def proc_minor_faults(pid: int) -> Optional[int]:
+    """Minor page faults of a process so far: a process whose big buffers land on fresh pages
+    (instead of reused ones) shows it here first."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[7])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def keep_big_buffers_on_the_heap() -> None:
+    """glibc policy for the driver's own process: 2.7 MB image buffers come from the heap and
+    freed memory stays there for the next one.
+
+    The driver serializes two 2.7 MB images 50 times a second.  With glibc's adaptive thresholds,
+    where those buffers land changes as the driver's records grow: in the hour-long soaks its CPU
+    went from ~20 % to ~35 % of a core after 20-25 min of wall time (py-spy: 3.7x more samples in
+    Image.serialize), and the pipeline, which shares the two cores, slowed with it.  Fixed
+    thresholds make the first minute and the last cost the same."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: its maximum, 32 MB
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: keep up to 1 GB of freed heap
+    except (OSError, AttributeError):
+        pass  # not glibc: nothing to tune
+
+
 def diag_is(status_name: str, which: str) -> bool:
     """The tracker node's status ("/softtrack: tracker") or the dense cloud's ("...: dense cloud")."""
     if which == "tracker":
@@ -269,6 +298,8 @@ class Soak:
                 row["rss_mb"][name] = rss
                 row["cpu_s"][name] = proc_cpu_s(pid)
         row["cpu_s"]["(driver)"] = proc_cpu_s(os.getpid())
+        row["minflt"] = {name: proc_minor_faults(pid) for name, pid in self.pids.items()}
+        row["minflt"]["(driver)"] = proc_minor_faults(os.getpid())
         with self.lock:
             self.rec.samples.append(row)
 
@@ -478,6 +509,10 @@ class Soak:
                 row["cpu_pct"] = {k: round(100.0 * (ss[-1]["cpu_s"][k] - ss[0]["cpu_s"][k]) / dt, 1)
                                   for k in ss[-1]["cpu_s"] if k in ss[0]["cpu_s"] and dt > 0
                                   and ss[-1]["cpu_s"][k] is not None and ss[0]["cpu_s"][k] is not None}
+                if "minflt" in ss[0] and "minflt" in ss[-1]:
+                    row["minflt_per_s"] = {k: round((ss[-1]["minflt"][k] - ss[0]["minflt"][k]) / dt)
+                                           for k in ss[-1]["minflt"] if dt > 0 and k in ss[0]["minflt"]
+                                           and None not in (ss[-1]["minflt"][k], ss[0]["minflt"][k])}
             rows.append(row)
 
         # windows: after warm-up, the first and the last (10 video minutes, or a third of what is left)
@@ -694,14 +729,17 @@ def print_minutes(s: dict, every: int = 1) -> None:
     names = sorted(s["memory"])
     short = {n: n.rsplit("/", 1)[-1] for n in names if s["memory"][n]["after_warmup_mb"] > 50}
     print("| video min | input Hz | answered | valid | latency p50 ms | p99 ms | errors | load | "
-          + " | ".join(f"{v} MB" for v in short.values()) + " |")
-    print("|" + "---|" * (8 + len(short)))
+          + " | ".join(f"{v} MB" for v in short.values()) + " | driver CPU % | driver faults/s |")
+    print("|" + "---|" * (10 + len(short)))
     for r in s["minutes"]:
         if r["minute"] % every and r["minute"] != len(s["minutes"]) - 1:
             continue
+        cpu = r.get("cpu_pct", {}).get("(driver)", float("nan"))
+        faults = r.get("minflt_per_s", {}).get("(driver)", float("nan"))
         print(f"| {r['minute'] + 1} | {r['input_hz']:.1f} | {r['answered']} | {r['valid']} | "
               f"{r['latency_p50_ms']:.1f} | {r['latency_p99_ms']:.0f} | {r['errors']} | {r['load1']:.1f} | "
-              + " | ".join(f"{r['rss_mb'].get(n, float('nan')):.0f}" for n in short) + " |")
+              + " | ".join(f"{r['rss_mb'].get(n, float('nan')):.0f}" for n in short)
+              + f" | {cpu:.0f} | {faults:.0f} |")
 
 
 # ---------------------------------------------------------------------------------------- main
@@ -744,6 +782,7 @@ def parser() -> argparse.ArgumentParser:
 def soak(args) -> tuple:
     """Runs one soak with a ROS node already initialized; returns (summary, failures)."""
     scene = Path(args.scene).resolve()
+    keep_big_buffers_on_the_heap()  # before the frames: they are 2.7 MB buffers too
     frames = load_frames(scene / "scene.bag")
     log(f"{len(frames)} frames of {scene} in memory; {args.video_minutes} min of video at {args.rate} Hz")
     runner = Soak(frames, args)

@@ -204,6 +204,7 @@ class TrackerNode:
         global FrameError, Tracker
         from softtrack.tracker import FrameError, Tracker, warm_up
 
+        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))  # ValueError on a bad period
         if rospy.get_param("~warm_up", True):
             # before the first real frame, not on it: see softtrack.tracker.warm_up
             size = rospy.get_param("~warm_up_size", [640, 360])  # warm_up refuses a bad one (ValueError)
@@ -213,7 +214,6 @@ class TrackerNode:
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
         start_periodic("softtrack: diagnostics", 1.0, self.publish_diagnostics)
-        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))
         self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
                                     buff_size=2 ** 24, tcp_nodelay=True)
 
@@ -576,19 +576,32 @@ class TrackerNode:
         self.pub_diag.publish(arr)
 
 
+def number_param(name: str, default, kind, minimum):
+    """A numeric private parameter; ValueError naming it when it is not a number >= ``minimum``."""
+    value = rospy.get_param(name, default)
+    try:
+        number = kind(value)
+        if isinstance(value, bool) or not number >= minimum:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ValueError(f"{name.lstrip('~')} must be a number >= {minimum}, not {value!r}") from None
+    return number
+
+
 def main():
     rospy.init_node("softtrack")
     import cv2
 
-    # One OpenCV thread: on a loaded 2-core machine, OpenCV's parallel loops wait for their slowest
-    # chunk, so a descheduled helper thread stalls the whole frame (tails of 50-80 ms seen); the
-    # tracker's own background worker already gives it a second core.
-    cv2.setNumThreads(int(rospy.get_param("~opencv_threads", 1)))
-    # The processing thread spends its time in OpenCV calls, which release the GIL, and must take
-    # it back after each one (~20 times a frame); while another Python thread (the re-initialization
-    # worker, rospy's receivers) runs, each retake waits up to the switch interval, 5 ms by default.
-    sys.setswitchinterval(float(rospy.get_param("~gil_switch_interval", 0.001)))
     try:
+        # One OpenCV thread: on a loaded 2-core machine, OpenCV's parallel loops wait for their
+        # slowest chunk, so a descheduled helper thread stalls the whole frame (tails of 50-80 ms
+        # seen); the tracker's own background worker already gives it a second core.
+        cv2.setNumThreads(number_param("~opencv_threads", 1, int, 1))
+        # The processing thread spends its time in OpenCV calls, which release the GIL, and must
+        # take it back after each one (~20 times a frame); while another Python thread (the
+        # re-initialization worker, rospy's receivers) runs, each retake waits up to the switch
+        # interval, 5 ms by default.
+        sys.setswitchinterval(number_param("~gil_switch_interval", 0.001, float, 1e-6))
         TrackerNode().start()
     except ValueError as exc:  # a bad parameter: one clear line, not a traceback
         rospy.logfatal("softtrack: bad parameter: %s", exc)
