@@ -178,10 +178,14 @@ class TrackerNodeTest(unittest.TestCase):
         self.assertIn("lost", [m.phase for m in later])
 
     def test_5_a_bad_parameter_is_one_fatal_line_and_exit_code_2(self):
-        """A second tracker node on this master, started as a user would with a bad parameter."""
-        for param, value in (("opencv_threads", "many"), ("gil_switch_interval", "0"),
-                             ("heap_trim_period", "soon"), ("warm_up_size", "[0, 1]")):
-            out = subprocess.run(["rosrun", "softtrack", "tracker_node", "__name:=softtrack_bad_param",
+        """A second tracker node on this master, started as a user would with a bad parameter; and
+        the tool distance node, which reads ~heap_trim_period with the same check."""
+        for node, param, value in (("tracker_node", "opencv_threads", "many"),
+                                   ("tracker_node", "gil_switch_interval", "0"),
+                                   ("tracker_node", "heap_trim_period", "soon"),
+                                   ("tracker_node", "warm_up_size", "[0, 1]"),
+                                   ("tool_distance_node", "heap_trim_period", "soon")):
+            out = subprocess.run(["rosrun", "softtrack", node, "__name:=softtrack_bad_param",
                                   f"_{param}:={value}"], capture_output=True, text=True, timeout=60)
             text = out.stdout + out.stderr
             self.assertEqual(out.returncode, 2, text)

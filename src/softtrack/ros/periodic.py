@@ -40,7 +40,7 @@ def start_periodic(name: str, period: float, work: Callable[[], None]) -> thread
     return thread
 
 
-def start_heap_trim(period) -> Optional[threading.Thread]:
+def start_heap_trim(period: float) -> Optional[threading.Thread]:
     """Gives freed heap memory back to the system every ``period`` wall-clock seconds (glibc's
     ``malloc_trim(0)``; None when ``period`` <= 0 or the C library is not glibc).
 
@@ -48,12 +48,8 @@ def start_heap_trim(period) -> Optional[threading.Thread]:
     inside its heaps for reuse, and which pages stay resident drifts with the order of the
     allocations: in the hour-long soaks the nodes' RSS floor rose 1-9 % in steps, run to run, with
     nothing left alive to account for it.  The call runs without the GIL (ctypes) and takes a few
-    milliseconds at most.  ValueError when ``period`` is not a number (a node's bad parameter).
+    milliseconds at most.
     """
-    try:
-        period = float(period)
-    except (TypeError, ValueError):
-        raise ValueError(f"heap_trim_period must be a number of seconds, not {period!r}") from None
     if period <= 0:
         return None
     try:

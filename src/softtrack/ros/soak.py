@@ -40,7 +40,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -130,24 +130,16 @@ def proc_rss_mb(pid: int) -> Optional[float]:
     return None
 
 
-def proc_cpu_s(pid: int) -> Optional[float]:
-    """utime + stime of a process, seconds."""
+def proc_cpu_and_faults(pid: int) -> Tuple[Optional[float], Optional[int]]:
+    """utime + stime of a process (seconds) and its minor page faults so far, from one read of
+    /proc/PID/stat; (None, None) when it is gone.  A process whose big buffers land on fresh pages
+    instead of reused ones shows it in its minor faults first."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), int(fields[7])
     except (OSError, IndexError, ValueError):
-        return None
-
-
-def proc_minor_faults(pid: int) -> Optional[int]:
-    """Minor page faults of a process so far: a process whose big buffers land on fresh pages
-    (instead of reused ones) shows it here first."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return int(f.read().rsplit(")", 1)[1].split()[7])
-    except (OSError, IndexError, ValueError):
-        return None
+        return None, None
 
 
 def keep_big_buffers_on_the_heap() -> None:
@@ -290,16 +282,14 @@ class Soak:
         with self.lock:
             published = len(self.rec.stamps)
         row = {"t": now - self.t0, "video_s": published / VIDEO_HZ, "rss_mb": {}, "cpu_s": {},
-               "alive": {}, "load1": os.getloadavg()[0]}
+               "minflt": {}, "alive": {}, "load1": os.getloadavg()[0]}
         for name, pid in self.pids.items():
             rss = proc_rss_mb(pid)
             row["alive"][name] = rss is not None
             if rss is not None:
                 row["rss_mb"][name] = rss
-                row["cpu_s"][name] = proc_cpu_s(pid)
-        row["cpu_s"]["(driver)"] = proc_cpu_s(os.getpid())
-        row["minflt"] = {name: proc_minor_faults(pid) for name, pid in self.pids.items()}
-        row["minflt"]["(driver)"] = proc_minor_faults(os.getpid())
+                row["cpu_s"][name], row["minflt"][name] = proc_cpu_and_faults(pid)
+        row["cpu_s"]["(driver)"], row["minflt"]["(driver)"] = proc_cpu_and_faults(os.getpid())
         with self.lock:
             self.rec.samples.append(row)
 
@@ -504,15 +494,16 @@ class Soak:
                    "errors": sum(1 for e in errors if t_lo <= e[0] - self.t0 <= t_hi),
                    "load1": float(np.mean([s["load1"] for s in ss])),
                    "rss_mb": {k: round(v, 1) for k, v in ss[-1]["rss_mb"].items()}}
-            if len(ss) >= 2:
-                dt = ss[-1]["t"] - ss[0]["t"]
-                row["cpu_pct"] = {k: round(100.0 * (ss[-1]["cpu_s"][k] - ss[0]["cpu_s"][k]) / dt, 1)
-                                  for k in ss[-1]["cpu_s"] if k in ss[0]["cpu_s"] and dt > 0
-                                  and ss[-1]["cpu_s"][k] is not None and ss[0]["cpu_s"][k] is not None}
-                if "minflt" in ss[0] and "minflt" in ss[-1]:
-                    row["minflt_per_s"] = {k: round((ss[-1]["minflt"][k] - ss[0]["minflt"][k]) / dt)
-                                           for k in ss[-1]["minflt"] if dt > 0 and k in ss[0]["minflt"]
-                                           and None not in (ss[-1]["minflt"][k], ss[0]["minflt"][k])}
+            dt = ss[-1]["t"] - ss[0]["t"] if len(ss) >= 2 else 0.0
+            if dt > 0:
+                def per_second(key, scale, digits):
+                    """Each process's rate of a cumulative counter over the minute's samples."""
+                    a, b = ss[0].get(key, {}), ss[-1].get(key, {})
+                    return {k: round(scale * (b[k] - a[k]) / dt, digits)
+                            for k in b if k in a and None not in (a[k], b[k])}
+
+                row["cpu_pct"] = per_second("cpu_s", 100.0, 1)
+                row["minflt_per_s"] = per_second("minflt", 1.0, None)
             rows.append(row)
 
         # windows: after warm-up, the first and the last (10 video minutes, or a third of what is left)

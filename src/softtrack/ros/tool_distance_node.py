@@ -40,7 +40,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from softtrack.msg import ActiveConstraint, ToolDistance
 from softtrack.ros.periodic import start_heap_trim, start_periodic
-from softtrack.ros.tracker_node import strip_frame_id
+from softtrack.ros.tracker_node import number_param, strip_frame_id
 from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
 
 COLORS = {UNKNOWN: (0.6, 0.6, 0.6), 1: (0.2, 0.9, 0.2), WARN: (1.0, 0.8, 0.0), STOP: (1.0, 0.1, 0.1)}
@@ -268,7 +268,7 @@ def main():
     rospy.init_node("softtrack_tool_distance")
     try:
         ToolDistanceNode()
-        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))
+        start_heap_trim(number_param("~heap_trim_period", 10.0))
     except ValueError as exc:
         rospy.logfatal("softtrack tool distance: bad parameter: %s", exc)
         raise SystemExit(2)

@@ -204,7 +204,7 @@ class TrackerNode:
         global FrameError, Tracker
         from softtrack.tracker import FrameError, Tracker, warm_up
 
-        start_heap_trim(rospy.get_param("~heap_trim_period", 10.0))  # ValueError on a bad period
+        start_heap_trim(number_param("~heap_trim_period", 10.0))
         if rospy.get_param("~warm_up", True):
             # before the first real frame, not on it: see softtrack.tracker.warm_up
             size = rospy.get_param("~warm_up_size", [640, 360])  # warm_up refuses a bad one (ValueError)
@@ -576,15 +576,17 @@ class TrackerNode:
         self.pub_diag.publish(arr)
 
 
-def number_param(name: str, default, kind, minimum):
-    """A numeric private parameter; ValueError naming it when it is not a number >= ``minimum``."""
+def number_param(name: str, default, kind=float, minimum=None):
+    """A numeric private parameter; ValueError naming it when it is not a number (>= ``minimum``
+    when one is given)."""
     value = rospy.get_param(name, default)
     try:
         number = kind(value)
-        if isinstance(value, bool) or not number >= minimum:
+        if isinstance(value, bool) or (minimum is not None and not number >= minimum):
             raise ValueError
     except (TypeError, ValueError):
-        raise ValueError(f"{name.lstrip('~')} must be a number >= {minimum}, not {value!r}") from None
+        at_least = f" >= {minimum}" if minimum is not None else ""
+        raise ValueError(f"{name.lstrip('~')} must be a number{at_least}, not {value!r}") from None
     return number
 
 
