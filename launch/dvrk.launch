@@ -43,6 +43,10 @@
   <!-- the most the four stamps of a stereo set may differ (s): the dVRK stamps its cameras apart by
        a few ms; it must stay below one frame period, or a lost image is replaced by its neighbour -->
   <arg name="max_stamp_difference" default="0.02"/>
+  <!-- diagnosis of memory over hours: a folder where the Python nodes append tracemalloc reports
+       every memory_report_period s ('' = off: tracing slows every allocation) -->
+  <arg name="memory_report_dir" default=""/>
+  <arg name="memory_report_period" default="60.0"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
   <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
@@ -84,6 +88,8 @@
     <param name="initial_polygon_scale" value="$(eval 1.0 / float(arg('downsampling_factor')))"/>
     <param name="state_dir" value="$(arg state_dir)"/>
     <param name="restore" value="$(arg restore)"/>
+    <param name="memory_report" value="$(arg memory_report_dir)/softtrack.txt" if="$(eval memory_report_dir != '')"/>
+    <param name="memory_report_period" value="$(arg memory_report_period)"/>
   </node>
 
   <node pkg="softtrack" type="tool_distance_node" name="softtrack_tool_distance" output="screen"
@@ -92,6 +98,9 @@
     <env name="MALLOC_ARENA_MAX" value="2"/>  <!-- as for the tracker node -->
     <param name="warn_distance" value="$(arg warn_distance)"/>
     <param name="stop_distance" value="$(arg stop_distance)"/>
+    <param name="memory_report" value="$(arg memory_report_dir)/softtrack_tool_distance.txt"
+           if="$(eval memory_report_dir != '')"/>
+    <param name="memory_report_period" value="$(arg memory_report_period)"/>
   </node>
 
   <node pkg="rviz" type="rviz" name="rviz" if="$(arg rviz)"

@@ -19,7 +19,7 @@ from softtrack.ros import soak
 #: test parameter -> soak option; their values are in the .test files, with the reasons
 OPTIONS = ("rate", "video_minutes", "warmup_minutes", "fault_every", "memory_window_s", "max_memory_growth",
            "memory_floor_mb", "max_p99_ms", "latency_ratio", "latency_slack_ms", "min_valid_ratio",
-           "max_unaccounted", "max_unaccounted_pct")
+           "min_jaccard", "max_unaccounted", "max_unaccounted_pct")
 
 
 class OverloadTest(unittest.TestCase):

@@ -58,3 +58,41 @@ def start_heap_trim(period: float) -> Optional[threading.Thread]:
         return None
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
     return start_periodic("heap trim", period, lambda: trim(0))
+
+
+def start_memory_report(path: str, period: float, frames: int = 6) -> Optional[threading.Thread]:
+    """A diagnosis aid for memory over hours (off by default: ``path`` empty): traces the
+    interpreter's allocations (tracemalloc, numpy's arrays included) and every ``period`` wall
+    seconds appends to ``path`` the process's RSS, what tracemalloc holds, and the 12 call sites
+    whose holdings grew most since the first report.  RSS rising while the traced total stays
+    flat points at the allocator (fragmentation) or at C/C++ code, not at Python objects kept alive.
+
+    Tracing slows every allocation: for diagnosis runs, not for the operating room.
+    """
+    if not path or period <= 0:
+        return None
+    import tracemalloc
+
+    tracemalloc.start(frames)
+    state = {"first": None, "t0": time.monotonic()}
+
+    def rss_mb() -> float:
+        with open("/proc/self/status") as f:
+            return int(f.read().split("VmRSS:")[1].split()[0]) / 1024.0
+
+    def report():
+        snap = tracemalloc.take_snapshot().filter_traces(
+            [tracemalloc.Filter(False, tracemalloc.__file__)])
+        current, peak = tracemalloc.get_traced_memory()
+        lines = [f"--- t {time.monotonic() - state['t0']:.0f} s: RSS {rss_mb():.1f} MB, traced "
+                 f"{current / 2 ** 20:.1f} MB (peak {peak / 2 ** 20:.1f} MB)"]
+        if state["first"] is None:
+            state["first"] = snap
+        else:
+            for stat in snap.compare_to(state["first"], "lineno")[:12]:
+                lines.append(f"  {stat.size_diff / 2 ** 10:+9.1f} KiB {stat.count_diff:+7d} blocks  "
+                             f"{stat.traceback[0]}")
+        with open(path, "a") as f:
+            f.write("\n".join(lines) + "\n")
+
+    return start_periodic("memory report", period, report)

@@ -177,6 +177,33 @@ def kinds(errors) -> Dict[str, int]:
     return out
 
 
+def ac_quality(claims: List[Tuple[np.ndarray, object]], image_size: Tuple[int, int],
+               at_most: int = 120) -> dict:
+    """How the valid constraints of a stretch of the run compare with the scene's truth.
+
+    ``claims``: (polygon in full-resolution pixels, the frame's GtFrame or None) for every valid
+    constraint of the stretch.  Returns the median AC area (thousands of pixels), the mean Jaccard
+    against the truth where the target is present (clipped to the image, as `softtrack evaluate`
+    does; on at most ``at_most`` claims spread evenly over the stretch, each Jaccard costs ~1 ms),
+    and how many claims were made while the target was absent (out of view or fully occluded).
+    """
+    from softtrack.evaluation import metrics
+    from softtrack.geometry import polygon_area
+
+    out = {"ac_area_kpx": float("nan"), "jaccard_mean": float("nan"), "valid_while_absent": 0}
+    if not claims:
+        return out
+    areas = [polygon_area(np.asarray(p, np.float64)) for p, _ in claims]
+    out["ac_area_kpx"] = round(float(np.median(areas)) / 1000.0, 2)
+    present = [(p, t) for p, t in claims if t is not None and t.present]
+    out["valid_while_absent"] = sum(1 for _, t in claims if t is not None and not t.present)
+    if present:
+        pick = np.unique(np.linspace(0, len(present) - 1, min(at_most, len(present))).round().astype(int))
+        out["jaccard_mean"] = round(float(np.mean(
+            [metrics.jaccard(present[i][0], present[i][1].polygon, image_size) for i in pick])), 3)
+    return out
+
+
 def percentile(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
@@ -188,7 +215,10 @@ class Record:
     stamps: List[int] = field(default_factory=list)  # left stamp of every published frame, ns
     t_pub: List[float] = field(default_factory=list)  # perf_counter just before the left image
     fault: List[str] = field(default_factory=list)  # "" or the fault this frame carried
-    answers: Dict[int, tuple] = field(default_factory=dict)  # stamp -> (t_recv, valid, phase, ms)
+    scene_frame: List[int] = field(default_factory=list)  # which frame of the scene it was
+    # stamp -> (t_recv, valid, phase, ms, re-initializations, live trackers)
+    answers: Dict[int, tuple] = field(default_factory=dict)
+    polygons: Dict[int, np.ndarray] = field(default_factory=dict)  # stamp -> valid AC, full-res pixels
     answer_order: List[int] = field(default_factory=list)  # stamps in the order answered
     lost_times: List[float] = field(default_factory=list)  # the watchdog's "lost" messages
     pauses: List[tuple] = field(default_factory=list)  # (start, end) of injected input pauses
@@ -200,8 +230,10 @@ class Record:
 
 
 class Soak:
-    def __init__(self, frames: List[Frame], args):
+    def __init__(self, frames: List[Frame], args, gt: Optional[dict] = None):
         self.frames = frames
+        self.full_width = frames[0].left.width
+        self.gt = gt or {}  # scene frame -> softtrack.evaluation.records.GtFrame
         self.args = args
         self.rec = Record()
         self.lock = threading.Lock()
@@ -226,8 +258,12 @@ class Soak:
                 if m.phase == "lost":
                     self.rec.lost_times.append(now)
                     return
-                self.rec.answers[s] = (now, bool(m.valid), m.phase, float(m.processing_ms))
+                self.rec.answers[s] = (now, bool(m.valid), m.phase, float(m.processing_ms), int(m.reinit_count),
+                                       int(m.live_trackers))
                 self.rec.answer_order.append(s)
+                if m.valid and m.polygon:  # in the tracker's image; the scene's truth is full-res
+                    k = self.full_width / float(m.image_width or self.full_width)
+                    self.rec.polygons[s] = np.array([(p.x * k, p.y * k) for p in m.polygon], np.float32)
 
         def on_rect(m):
             with self.lock:
@@ -290,6 +326,9 @@ class Soak:
                 row["rss_mb"][name] = rss
                 row["cpu_s"][name], row["minflt"][name] = proc_cpu_and_faults(pid)
         row["cpu_s"]["(driver)"], row["minflt"]["(driver)"] = proc_cpu_and_faults(os.getpid())
+        cloud = self.diag_values("constraint cloud")
+        if cloud and "last points" in cloud:  # the size of the last constraint cloud (1 Hz status)
+            row["cloud_points"] = int(float(cloud["last points"]))
         with self.lock:
             self.rec.samples.append(row)
 
@@ -343,6 +382,7 @@ class Soak:
         with self.lock:  # the measured run starts here: counters are taken relative to now
             self.rec.answers.clear()
             self.rec.answer_order.clear()
+            self.rec.polygons.clear()
             self.rec.rect_stamps.clear()
             self.rec.errors.clear()
             self.rec.lost_times.clear()
@@ -391,6 +431,7 @@ class Soak:
                 self.rec.stamps.append(stamp_ns)
                 self.rec.t_pub.append(t_pub)
                 self.rec.fault.append(fault)
+                self.rec.scene_frame.append(ping_pong(len(self.frames), k))
             if time.perf_counter() - last_report > 60.0:
                 last_report = time.perf_counter()
                 self.progress(k + 1, n_total)
@@ -465,6 +506,8 @@ class Soak:
             rec = self.rec
             stamps, t_pub, fault = list(rec.stamps), list(rec.t_pub), list(rec.fault)
             answers = dict(rec.answers)
+            polygons = dict(rec.polygons)
+            scene_frame = list(rec.scene_frame)
             answer_order = list(rec.answer_order)
             rect = set(rec.rect_stamps)
             errors = list(rec.errors)
@@ -478,6 +521,11 @@ class Soak:
                         for s, t in zip(stamps, t_pub)])
         valid = np.array([bool(answers[s][1]) if s in answers else False for s in stamps])
         answered = ~np.isnan(lat)
+        image_size = (self.full_width, self.frames[0].left.height)
+
+        def claims(sl):
+            """(valid polygon, the scene's truth for that frame) of the frames in ``sl``."""
+            return [(polygons[s], self.gt.get(f)) for s, f in zip(stamps[sl], scene_frame[sl]) if s in polygons]
 
         # per minute of video
         rows = []
@@ -493,7 +541,12 @@ class Soak:
                    "latency_p99_ms": percentile(lat[sl][answered[sl]], 99),
                    "errors": sum(1 for e in errors if t_lo <= e[0] - self.t0 <= t_hi),
                    "load1": float(np.mean([s["load1"] for s in ss])),
-                   "rss_mb": {k: round(v, 1) for k, v in ss[-1]["rss_mb"].items()}}
+                   "rss_mb": {k: round(v, 1) for k, v in ss[-1]["rss_mb"].items()},
+                   **ac_quality(claims(sl), image_size)}
+            # an invalid constraint has an empty cloud: the size of the valid ones
+            points = [s["cloud_points"] for s in ss if s.get("cloud_points")]
+            if points:
+                row["cloud_points"] = int(np.median(points))
             dt = ss[-1]["t"] - ss[0]["t"] if len(ss) >= 2 else 0.0
             if dt > 0:
                 def per_second(key, scale, digits):
@@ -506,6 +559,9 @@ class Soak:
                 row["minflt_per_s"] = per_second("minflt", 1.0, None)
             rows.append(row)
 
+        if args.answers:
+            self.write_answers(Path(args.answers), stamps, scene_frame, fault, answers, polygons, image_size)
+
         # windows: after warm-up, the first and the last (10 video minutes, or a third of what is left)
         warm = min(n, int(args.warmup_minutes * 60 * VIDEO_HZ))
         win = max(1, min(int(10 * 60 * VIDEO_HZ), (n - warm) // 3))
@@ -516,7 +572,8 @@ class Soak:
             return {"video_min": [round(sl.start / VIDEO_HZ / 60, 2), round(sl.stop / VIDEO_HZ / 60, 2)],
                     "frames": sl.stop - sl.start, "answered": int(a.sum()), "valid": int(valid[sl].sum()),
                     "latency_p50_ms": percentile(lat[sl][a], 50), "latency_p99_ms": percentile(lat[sl][a], 99),
-                    "latency_max_ms": float(np.nanmax(lat[sl])) if a.any() else float("nan")}
+                    "latency_max_ms": float(np.nanmax(lat[sl])) if a.any() else float("nan"),
+                    **ac_quality(claims(sl), image_size, at_most=600)}
 
         # memory: median of the samples in the first `memory_window_s` after warm-up vs the last ones
         t_warm = (t_pub[warm] - self.t0) if warm < n else samples[-1]["t"]
@@ -624,12 +681,33 @@ class Soak:
             "minutes": rows,
         }
 
+    def write_answers(self, path: Path, stamps, scene_frame, fault, answers, polygons, image_size):
+        """One JSON line per published frame: what came back for it, and how good it was."""
+        from softtrack.evaluation import metrics
+        from softtrack.geometry import polygon_area
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "w") as f:
+            for k, (s, i, why) in enumerate(zip(stamps, scene_frame, fault)):
+                line = {"k": k, "video_s": round(k / VIDEO_HZ, 2), "scene_frame": i, "fault": why}
+                if s in answers:
+                    _, valid, phase, ms, reinits, live = answers[s]
+                    line.update(phase=phase, valid=valid, ms=round(ms, 1), reinits=reinits, live=live)
+                    truth = self.gt.get(i)
+                    line["visibility"] = truth.visibility if truth is not None else None
+                    if s in polygons:
+                        line["ac_kpx"] = round(polygon_area(polygons[s].astype(np.float64)) / 1000.0, 2)
+                        if truth is not None and truth.present:
+                            line["jaccard"] = round(metrics.jaccard(polygons[s], truth.polygon, image_size), 3)
+                f.write(json.dumps(line) + "\n")
+
 
 # ---------------------------------------------------------------------------------------- verdict
 def judge(s: dict, args) -> List[str]:
     """The soak's criteria; each failure is one line.  Bounds are arguments (the CI version relaxes
     them): memory growth, latency p99 and the last window against the first, no unexpected error,
-    no dead node, valid constraints in the last window, the accounting closing up."""
+    no dead node, valid constraints in the last window that match the scene's truth, the accounting
+    closing up."""
     fails = []
     for name, m in s["memory"].items():
         # a floor of a few MB: small processes' RSS moves by allocator pages, not by leaks
@@ -652,6 +730,12 @@ def judge(s: dict, args) -> List[str]:
     if f["frames"] and l["valid"] < max(1, args.min_valid_ratio * f["valid"] * l["frames"] / f["frames"]):
         fails.append(f"valid constraints in the last window: {l['valid']} of {l['frames']} frames (first "
                      f"window {f['valid']} of {f['frames']})")
+    for name, w in (("first", f), ("last", l)):
+        # a valid constraint must be the right one: drift or a wrong re-initialization shows here
+        j = w.get("jaccard_mean", float("nan"))
+        if args.min_jaccard and math.isfinite(j) and j < args.min_jaccard:
+            fails.append(f"mean Jaccard of the valid constraints against the scene's truth in the {name} window: "
+                         f"{j:.3f} < {args.min_jaccard} (median AC {w['ac_area_kpx']:.1f} kpx)")
     acc = s["accounting"]
     if acc["unaccounted"] > max(args.max_unaccounted, args.max_unaccounted_pct / 100.0 * acc["published"]):
         fails.append(f"{acc['unaccounted']} of {acc['published']} frames neither answered nor counted as "
@@ -687,7 +771,9 @@ def print_summary(s: dict, fails: List[str]) -> None:
     for name, w in (("first", f), ("last", l)):
         print(f"  {name} window (video min {w['video_min'][0]}-{w['video_min'][1]}): p50 "
               f"{w['latency_p50_ms']:.1f} ms, p99 {w['latency_p99_ms']:.1f} ms, max {w['latency_max_ms']:.1f} ms; "
-              f"answered {w['answered']} / {w['frames']}, valid {w['valid']}")
+              f"answered {w['answered']} / {w['frames']}, valid {w['valid']}"
+              + (f"; AC {w['ac_area_kpx']:.1f} kpx, mean Jaccard {w['jaccard_mean']:.3f}, valid while "
+                 f"absent {w['valid_while_absent']}" if "jaccard_mean" in w else ""))
     print("memory (RSS, 10th percentile of the samples after warm-up -> at the end):")
     for name, m in sorted(s["memory"].items()):
         print(f"  {name:34s} {m['after_warmup_mb']:8.1f} -> {m['end_mb']:8.1f} MB ({m['growth_pct']:+.2f} %)")
@@ -720,17 +806,21 @@ def print_minutes(s: dict, every: int = 1) -> None:
     names = sorted(s["memory"])
     short = {n: n.rsplit("/", 1)[-1] for n in names if s["memory"][n]["after_warmup_mb"] > 50}
     print("| video min | input Hz | answered | valid | latency p50 ms | p99 ms | errors | load | "
-          + " | ".join(f"{v} MB" for v in short.values()) + " | driver CPU % | driver faults/s |")
-    print("|" + "---|" * (10 + len(short)))
+          + " | ".join(f"{v} MB" for v in short.values())
+          + " | tracker CPU % | AC kpx | Jaccard | cloud points | driver CPU % | driver faults/s |")
+    print("|" + "---|" * (14 + len(short)))
     for r in s["minutes"]:
         if r["minute"] % every and r["minute"] != len(s["minutes"]) - 1:
             continue
         cpu = r.get("cpu_pct", {}).get("(driver)", float("nan"))
         faults = r.get("minflt_per_s", {}).get("(driver)", float("nan"))
+        tracker_cpu = r.get("cpu_pct", {}).get(TRACKER_NODE, float("nan"))
+        area, jaccard = r.get("ac_area_kpx", float("nan")), r.get("jaccard_mean", float("nan"))
         print(f"| {r['minute'] + 1} | {r['input_hz']:.1f} | {r['answered']} | {r['valid']} | "
               f"{r['latency_p50_ms']:.1f} | {r['latency_p99_ms']:.0f} | {r['errors']} | {r['load1']:.1f} | "
               + " | ".join(f"{r['rss_mb'].get(n, float('nan')):.0f}" for n in short)
-              + f" | {cpu:.0f} | {faults:.0f} |")
+              + f" | {tracker_cpu:.0f} | {area:.1f} | {jaccard:.2f} | {r.get('cloud_points', '')} | "
+              f"{cpu:.0f} | {faults:.0f} |")
 
 
 # ---------------------------------------------------------------------------------------- main
@@ -756,10 +846,16 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--latency-ratio", type=float, default=1.5)
     ap.add_argument("--latency-slack-ms", type=float, default=40.0)
     ap.add_argument("--min-valid-ratio", type=float, default=0.5)
+    ap.add_argument("--min-jaccard", type=float, default=0.7,
+                    help="mean Jaccard of the valid constraints against the scene's truth, in the first and "
+                         "the last window (0 = no check; ~0.9 on exp5 when tracking is right)")
     ap.add_argument("--max-unaccounted", type=int, default=5,
                     help="frames neither answered nor counted as dropped: at most this many, or")
     ap.add_argument("--max-unaccounted-pct", type=float, default=0.2, help="this percent of those published")
     ap.add_argument("--json", default=None, help="write the summary and per-minute rows here")
+    ap.add_argument("--answers", default=None, metavar="ANSWERS.jsonl",
+                    help="write one line per published frame here: the constraint that came back for it "
+                         "(phase, validity, AC area, Jaccard against the scene's truth)")
     ap.add_argument("--use-running-graph", action="store_true",
                     help="use the master and dvrk.launch already running (rostests)")
     ap.add_argument("--log", default=None, help="roslaunch output (default: next to --json, or build/soak)")
@@ -776,7 +872,12 @@ def soak(args) -> tuple:
     keep_big_buffers_on_the_heap()  # before the frames: they are 2.7 MB buffers too
     frames = load_frames(scene / "scene.bag")
     log(f"{len(frames)} frames of {scene} in memory; {args.video_minutes} min of video at {args.rate} Hz")
-    runner = Soak(frames, args)
+    gt = None
+    if (scene / "gt.jsonl").exists():  # the simulator's truth: how good the constraints stay
+        from softtrack.evaluation.records import load_gt
+
+        gt = load_gt(scene / "gt.jsonl")
+    runner = Soak(frames, args, gt)
     summary = runner.run()
     fails = judge(summary, args)
     if args.json:

@@ -12,7 +12,8 @@ constraint is UNKNOWN), ``~instrument_radius``/``~instrument_length`` (m: the in
 around its shaft, along the tip frame's -z axis, are left out), ``~max_points`` (a denser constraint
 cloud is thinned to this many points before the k-d tree is built), ``~rate`` (Hz),
 ``~watchdog_periods``/``~watchdog_min_timeout`` (see below), ``~heap_trim_period`` (s, as the
-tracker node's).
+tracker node's), ``~memory_report``/``~memory_report_period`` (a file and a period in s: a
+diagnosis aid, off by default, see softtrack.ros.periodic.start_memory_report).
 
 Never stale: besides an invalid or old constraint, every tip is UNKNOWN when the constraint or its
 points stop coming: no message for ``~watchdog_periods`` (2) of their usual periods, at least
@@ -39,7 +40,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from softtrack.msg import ActiveConstraint, ToolDistance
-from softtrack.ros.periodic import start_heap_trim, start_periodic
+from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.tracker_node import number_param, strip_frame_id
 from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
 
@@ -269,6 +270,8 @@ def main():
     try:
         ToolDistanceNode()
         start_heap_trim(number_param("~heap_trim_period", 10.0))
+        start_memory_report(str(rospy.get_param("~memory_report", "")),
+                            number_param("~memory_report_period", 60.0, float, 1.0))
     except ValueError as exc:
         rospy.logfatal("softtrack tool distance: bad parameter: %s", exc)
         raise SystemExit(2)

@@ -13,7 +13,9 @@ half-resolution rectified image), ``~mode`` and every field of TrackerConfig by 
 ``~warm_up`` (default true: a throwaway tracker runs a synthetic clip of ``~warm_up_size``
 before the node subscribes, so that imports and first-call set-ups do not stall the first frames);
 ``~heap_trim_period`` (s, default 10, 0 = never: freed heap memory is given back to the system at
-this period, see softtrack.ros.periodic.start_heap_trim).
+this period, see softtrack.ros.periodic.start_heap_trim); ``~memory_report`` and
+``~memory_report_period`` (a file and a period in s: tracemalloc reports for diagnosing memory over
+hours, off by default, see softtrack.ros.periodic.start_memory_report).
 
 Restarts: every AC definition (service, ``~initial_polygon``) is persisted in ``~state_dir``
 (polygon, image size and the frame it was drawn on; see ac_state.py).  A node that starts in the
@@ -59,7 +61,7 @@ from softtrack.geometry import PolygonError, validate_polygon
 from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
-from softtrack.ros.periodic import start_heap_trim, start_periodic
+from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.srv import SetConstraint, SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
@@ -205,6 +207,8 @@ class TrackerNode:
         from softtrack.tracker import FrameError, Tracker, warm_up
 
         start_heap_trim(number_param("~heap_trim_period", 10.0))
+        start_memory_report(str(rospy.get_param("~memory_report", "")),
+                            number_param("~memory_report_period", 60.0, float, 1.0))
         if rospy.get_param("~warm_up", True):
             # before the first real frame, not on it: see softtrack.tracker.warm_up
             size = rospy.get_param("~warm_up_size", [640, 360])  # warm_up refuses a bad one (ValueError)

@@ -1,0 +1,86 @@
+"""The soak's figures of constraint quality (softtrack.ros.soak.ac_quality, no ROS needed): what
+tells a drifting or wrong constraint over an hour from a good one."""
+
+import math
+
+import numpy as np
+
+from softtrack.evaluation.records import GtFrame
+from softtrack.ros.soak import ac_quality
+
+SQUARE = np.array([[100, 100], [300, 100], [300, 300], [100, 300]], np.float32)  # 40 000 px
+SIZE = (1280, 720)
+
+
+def truth(poly, visibility="SAV"):
+    return GtFrame(frame=0, polygon=None if poly is None else np.asarray(poly, float), visibility=visibility)
+
+
+def test_exact_claims_score_one_and_report_their_area():
+    q = ac_quality([(SQUARE, truth(SQUARE))] * 5, SIZE)
+    assert q["jaccard_mean"] == 1.0
+    assert q["ac_area_kpx"] == 40.0
+    assert q["valid_while_absent"] == 0
+
+
+def test_a_grown_constraint_shows_in_area_and_jaccard():
+    grown = np.array([[100, 100], [500, 100], [500, 300], [100, 300]], np.float32)  # twice the area
+    q = ac_quality([(grown, truth(SQUARE))], SIZE)
+    assert q["ac_area_kpx"] == 80.0
+    assert abs(q["jaccard_mean"] - 0.5) < 0.01
+
+
+def test_claims_while_the_target_is_absent_are_counted_not_scored():
+    claims = [(SQUARE, truth(SQUARE)), (SQUARE, truth(None, "OFV")), (SQUARE, truth(None, "OFV"))]
+    q = ac_quality(claims, SIZE)
+    assert q["valid_while_absent"] == 2
+    assert q["jaccard_mean"] == 1.0  # only the present frame is scored
+
+
+def test_truth_clipped_to_the_image_like_the_evaluation():
+    half_out = np.array([[1180, 100], [1380, 100], [1380, 300], [1180, 300]], np.float32)
+    inside = np.array([[1180, 100], [1280, 100], [1280, 300], [1180, 300]], np.float32)
+    assert ac_quality([(inside, truth(half_out))], SIZE)["jaccard_mean"] > 0.99
+
+
+def test_scores_a_spread_subsample_of_long_stretches():
+    shifted = SQUARE + np.float32([100, 0])  # Jaccard 1/3 against the truth
+    claims = [(SQUARE, truth(SQUARE))] * 500 + [(shifted, truth(SQUARE))] * 500
+    q = ac_quality(claims, SIZE, at_most=10)
+    assert abs(q["jaccard_mean"] - (1 + 1 / 3) / 2) < 0.01  # both halves sampled
+
+
+def test_no_claims_and_no_truth():
+    q = ac_quality([], SIZE)
+    assert math.isnan(q["jaccard_mean"]) and math.isnan(q["ac_area_kpx"])
+    q = ac_quality([(SQUARE, None)], SIZE)  # a scene without gt.jsonl: the area only
+    assert q["ac_area_kpx"] == 40.0 and math.isnan(q["jaccard_mean"])
+
+
+def healthy_summary(jaccard_first=0.9, jaccard_last=0.9):
+    """The figures of a soak that met every criterion (as softtrack.ros.soak.Soak.summary gives them)."""
+    def window(j):
+        return {"video_min": [5.0, 15.0], "frames": 15000, "answered": 10000, "valid": 7000,
+                "latency_p50_ms": 30.0, "latency_p99_ms": 130.0, "latency_max_ms": 250.0,
+                "ac_area_kpx": 35.0, "jaccard_mean": j, "valid_while_absent": 0}
+
+    lost = {"tracker (processed, no constraint)": 0}
+    return {"memory": {"/softtrack": {"after_warmup_mb": 300.0, "end_mb": 301.0, "growth_pct": 0.3}},
+            "dead_nodes": [], "errors_unexpected": [], "first_window": window(jaccard_first),
+            "last_window": window(jaccard_last),
+            "accounting": {"unaccounted": 0, "published": 90000, "dense_books_difference": 0,
+                           "lost_by_stage": lost, "tracker_bad": 0, "tracker_received": 60000, "answered": 60000},
+            "answers_out_of_order": 0, "last_frame_answered": True, "watchdog_lost_in_pauses": 20,
+            "faults": {"pause": 20}}
+
+
+def test_judge_fails_a_run_whose_valid_constraints_are_wrong():
+    from softtrack.ros.soak import judge, parser
+
+    args = parser().parse_args([])
+    assert judge(healthy_summary(), args) == []
+    # the hour of 13 Dec 2026 12:29 UTC: valid constraints three times too large from minute 2
+    fails = judge(healthy_summary(0.274, 0.226), args)
+    assert len(fails) == 2 and all("mean Jaccard" in f for f in fails)
+    assert judge(healthy_summary(0.274, 0.226), parser().parse_args(["--min-jaccard", "0"])) == []
+    assert judge(healthy_summary(float("nan"), float("nan")), args) == []  # a scene without truth
