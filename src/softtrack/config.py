@@ -34,6 +34,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "max_trackers": 10000,
     "scene_recovery": False,
     "exits_are_not_losses": False,
+    "reacquire_max_area_change": 0.0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -172,6 +173,14 @@ class TrackerConfig:
     #: homography re-initialization: the new polygon's area must be within this factor of the
     #: template polygon's area
     max_area_change: float = 3.0
+    #: realtime: an AC found again (re-initialization, scene recovery) is refused when its area is
+    #: not within this factor of the area the surgeon drew it with (0 = no check). The template
+    #: bound above compares with a template's polygon: in the hour-long soak a wrong homography
+    #: 2.7-2.9x the size passed it, was tracked as valid and fed the buffer templates of its size,
+    #: and a bound on the last tracked area let re-found ACs grow step by step. The simulator's
+    #: scenes keep the AC within 0.5-1.6x of the drawn area (exp5); a camera that zooms in or out
+    #: further than the bound needs the AC drawn again to re-find it (tracking follows any zoom).
+    reacquire_max_area_change: float = 2.2
 
     def __post_init__(self) -> None:
         self.validate()
@@ -230,6 +239,9 @@ class TrackerConfig:
             raise ValueError("need 0 < canny_low <= canny_high <= 1")
         if not 0.0 < self.reliability_accept <= self.reliability_green <= 1.0:
             raise ValueError("need 0 < reliability_accept <= reliability_green <= 1")
+        if self.reacquire_max_area_change != 0 and not self.reacquire_max_area_change >= 1.0:
+            raise ValueError(f"reacquire_max_area_change must be 0 (off) or >= 1, not "
+                             f"{self.reacquire_max_area_change}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:
             raise ValueError("lk_levels >= 1, max_trackers >= 3 and buffer_interval >= 1 are required")
 

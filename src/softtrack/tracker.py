@@ -225,6 +225,10 @@ class Tracker:
             done = w.take_reinit()
             if done is not None:
                 outcome, track, frame_at, gray_at = done
+                if outcome.accepted and not self._size_consistent(track.polygon):
+                    outcome = ReinitOutcome(None, outcome.reliability, self._size_refusal(track.polygon),
+                                            cluster_points=outcome.cluster_points, ms=outcome.ms,
+                                            frame=outcome.frame)
                 self._record(outcome)
                 if outcome.accepted:
                     # bring the worker's AC (tracked up to frame_at) forward to this frame
@@ -299,7 +303,7 @@ class Tracker:
             if self._scene.lost:
                 self._scene = None  # the scene is gone for good: only template matching can help now
             return False
-        if not pred.accepted:
+        if not pred.accepted or not self._size_consistent(pred.polygon):
             return False
         mask = geometry.polygon_mask(pred.polygon, p.gray.shape) & tissue_mask(p.color, self.config)
         pts = corner_points(p.gray, mask, self.config.max_trackers)
@@ -309,6 +313,24 @@ class Tracker:
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
+
+    def _drawn_area(self) -> float:
+        """The AC's area as the surgeon drew it (0 before init)."""
+        surgeon = self.buffer.surgeon
+        return geometry.polygon_area(surgeon.polygon) if surgeon is not None else 0.0
+
+    def _size_consistent(self, polygon: np.ndarray) -> bool:
+        """Whether an AC found again has about the size the surgeon drew it
+        (``reacquire_max_area_change``).  The drawn size, not the last tracked one: in the
+        hour-long soak re-found ACs grew step by step, each within the bound of the one before."""
+        bound, drawn = self.config.reacquire_max_area_change, self._drawn_area()
+        if bound <= 0 or drawn <= 0:
+            return True
+        return 1.0 / bound <= geometry.polygon_area(polygon) / drawn <= bound
+
+    def _size_refusal(self, polygon: np.ndarray) -> str:
+        return (f"refused: {geometry.polygon_area(polygon) / self._drawn_area():.2f}x the area the AC was "
+                f"drawn with (bound {self.config.reacquire_max_area_change}x)")
 
     # ---------------------------------------------------------------------------- tracking
     def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float) -> None:

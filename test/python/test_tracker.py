@@ -242,3 +242,58 @@ def test_warm_up_refuses_a_bad_size_with_a_value_error(size):
 
     with pytest.raises(ValueError, match="warm-up size"):
         warm_up(TrackerConfig(mode="thesis"), size)
+
+
+@pytest.mark.parametrize("scene_recovery", [False, True])
+@pytest.mark.parametrize("bound", [2.2, 0.0])
+def test_an_ac_found_again_at_another_size_is_refused(blackout_sequence, scene_recovery, bound):
+    """The AC re-found after the black-out has the drawn size; tell the tracker it was drawn a
+    third as large: with the bound on, neither the worker's re-initialization nor the scene
+    recovery may claim it; with it off (0), both do."""
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime", scene_recovery=scene_recovery,
+                                      reacquire_max_area_change=bound))
+    tr.init(seq.frames[0], seq.polygon)
+    claimed_after = []
+    for i, f in enumerate(seq.frames[1:], start=1):
+        time.sleep(0.03)
+        r = tr.update(f)
+        if i == 26:
+            assert r.phase == REINIT
+            drawn = tr._drawn_area() / 3.0
+            tr._drawn_area = lambda: drawn
+        if i >= 30 and r.polygon is not None:
+            claimed_after.append(i)
+    tr.close()
+    if bound:
+        assert not claimed_after, f"claimed at frames {claimed_after[:5]}"
+        if not scene_recovery:
+            assert any(o.reason.startswith("refused:") for o in tr.reinit_history)
+    else:
+        assert claimed_after and claimed_after[0] <= 55
+
+
+def test_reacquired_size_is_checked_against_the_drawn_area(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    tr.init(seq.frames[0], seq.polygon)
+    poly = np.asarray(seq.polygon, float) * tr.config.scale
+    centre = poly.mean(axis=0)
+
+    def scaled(area_factor):
+        return centre + (poly - centre) * np.sqrt(area_factor)
+
+    assert tr._size_consistent(scaled(2.0)) and tr._size_consistent(scaled(0.5))
+    assert not tr._size_consistent(scaled(2.9)) and not tr._size_consistent(scaled(0.3))
+    tr._last_area *= 2.0  # what was tracked last does not move the bound: no step-by-step growth
+    assert not tr._size_consistent(scaled(2.9))
+    message = tr._size_refusal(scaled(2.9))
+    assert message.startswith("refused:") and "2.90x" in message
+    tr.close()
+
+
+def test_reacquire_bound_is_realtime_only_and_checked():
+    assert TrackerConfig.preset("thesis").reacquire_max_area_change == 0.0
+    assert TrackerConfig().reacquire_max_area_change > 1.0
+    with pytest.raises(ValueError, match="reacquire_max_area_change"):
+        TrackerConfig(reacquire_max_area_change=0.5)
