@@ -11,6 +11,7 @@ pass, then the five biggest growths since the third pass. A benchmark: it assert
 import argparse
 import glob
 import json
+import os
 import time
 import tracemalloc
 from pathlib import Path
@@ -19,14 +20,10 @@ import cv2
 import numpy as np
 
 from softtrack.config import TrackerConfig
+from softtrack.ros.graph import proc_rss_mb
 from softtrack.tracker import Tracker
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        return int(f.read().split("VmRSS:")[1].split()[0]) / 1024.0
 
 
 def main() -> int:
@@ -52,7 +49,7 @@ def main() -> int:
             time.sleep(0.01)  # let the background worker run, as between camera frames
         if k == 2:
             baseline = tracemalloc.take_snapshot()
-        print(f"pass {k}: {n} frames, RSS {rss_mb():.1f} MB, traced "
+        print(f"pass {k}: {n} frames, RSS {proc_rss_mb(os.getpid()):.1f} MB, traced "
               f"{tracemalloc.get_traced_memory()[0] / 1e6:.1f} MB, re-initializations "
               f"{len(tracker.reinit_history)}", flush=True)
     if baseline is not None:

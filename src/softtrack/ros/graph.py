@@ -43,3 +43,14 @@ def node_pids(caller: str = CALLER) -> Dict[str, int]:
             pids[name] = pid
     return pids
 
+
+def proc_rss_mb(pid: int) -> Optional[float]:
+    """A process's resident memory (VmRSS) in MB; None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None

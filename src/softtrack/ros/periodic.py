@@ -7,11 +7,14 @@ ROSTimeMovedBackwardsException when a bag loops, which is exactly when a watchdo
 from __future__ import annotations
 
 import ctypes
+import os
 import threading
 import time
 from typing import Callable, Optional
 
 import rospy
+
+from softtrack.ros.graph import proc_rss_mb
 
 
 def start_periodic(name: str, period: float, work: Callable[[], None]) -> threading.Thread:
@@ -76,15 +79,11 @@ def start_memory_report(path: str, period: float, frames: int = 6) -> Optional[t
     tracemalloc.start(frames)
     state = {"first": None, "t0": time.monotonic()}
 
-    def rss_mb() -> float:
-        with open("/proc/self/status") as f:
-            return int(f.read().split("VmRSS:")[1].split()[0]) / 1024.0
-
     def report():
         snap = tracemalloc.take_snapshot().filter_traces(
             [tracemalloc.Filter(False, tracemalloc.__file__)])
         current, peak = tracemalloc.get_traced_memory()
-        lines = [f"--- t {time.monotonic() - state['t0']:.0f} s: RSS {rss_mb():.1f} MB, traced "
+        lines = [f"--- t {time.monotonic() - state['t0']:.0f} s: RSS {proc_rss_mb(os.getpid()):.1f} MB, traced "
                  f"{current / 2 ** 20:.1f} MB (peak {peak / 2 ** 20:.1f} MB)"]
         if state["first"] is None:
             state["first"] = snap

@@ -44,7 +44,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from softtrack.ros.graph import node_pids
+from softtrack.ros.graph import node_pids, proc_rss_mb
 from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
@@ -119,17 +119,6 @@ def ping_pong(n: int, k: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------- graph
-def proc_rss_mb(pid: int) -> Optional[float]:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
-
 def proc_cpu_and_faults(pid: int) -> Tuple[Optional[float], Optional[int]]:
     """utime + stime of a process (seconds) and its minor page faults so far, from one read of
     /proc/PID/stat; (None, None) when it is gone.  A process whose big buffers land on fresh pages
