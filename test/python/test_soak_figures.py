@@ -84,3 +84,19 @@ def test_judge_fails_a_run_whose_valid_constraints_are_wrong():
     assert len(fails) == 2 and all("mean Jaccard" in f for f in fails)
     assert judge(healthy_summary(0.274, 0.226), parser().parse_args(["--min-jaccard", "0"])) == []
     assert judge(healthy_summary(float("nan"), float("nan")), args) == []  # a scene without truth
+
+
+def test_an_unwritable_output_is_refused_before_the_run(tmp_path):
+    """--json / --answers are checked before anything starts: one line and exit 2, not a
+    traceback after half an hour with the run's figures lost."""
+    import subprocess
+    import sys
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for option in ("--answers", "--json"):
+        r = subprocess.run([sys.executable, "-m", "softtrack.ros.soak", option, str(blocker / "out.jsonl")],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().startswith("softtrack soak: cannot write") and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1

@@ -883,6 +883,14 @@ def main(argv=None) -> int:
             k: v for k, v in summary["args"].items() if k not in ("table", "table_every")}})))
         print_minutes(summary, args.table_every)
         return 0
+    for out in (args.json, args.answers):  # refused now, not after half an hour of run
+        if out:
+            try:
+                Path(out).parent.mkdir(parents=True, exist_ok=True)
+                Path(out).touch()
+            except OSError as exc:
+                print(f"softtrack soak: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+                return 2
     scene = Path(args.scene).resolve()
     ensure_scene(scene, args.scenario, args.frames)
     procs = Processes()
