@@ -41,9 +41,11 @@ test: test-python test-ros
 test-python:
 	$(PY) -m pytest -q test/python
 
+# catkin_test_results names the failed files; tools/test-failures.py then says why, last, where
+# the tail of a CI log shows it.
 test-ros:
 	cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | $(ROOT)/tools/quiet-build.sh
-	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results
+	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results || { $(ROOT)/tools/test-failures.py build/test_results; exit 1; }
 
 bench:
 	$(PY) -m softtrack bench

@@ -21,6 +21,8 @@
   <!-- rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/') -->
   <arg name="camera_frame" default="left_frame"/>
   <arg name="rviz_args" default=""/>
+  <!-- a command rviz runs under, e.g. one that sets DISPLAY (the rostests' on_test_display.sh) -->
+  <arg name="rviz_launch_prefix" default=""/>
   <!-- killed nodes come back (the nodelets reload into a respawned manager once their bond to the
        dead one times out, ~4 s); the tracker node restores its persisted AC from state_dir -->
   <arg name="respawn" default="true"/>
@@ -103,6 +105,6 @@
     <param name="memory_report_period" value="$(arg memory_report_period)"/>
   </node>
 
-  <node pkg="rviz" type="rviz" name="rviz" if="$(arg rviz)"
+  <node pkg="rviz" type="rviz" name="rviz" if="$(arg rviz)" launch-prefix="$(arg rviz_launch_prefix)"
         args="-d $(find softtrack)/rviz/softtrack.rviz -f $(arg camera_frame) $(arg rviz_args)"/>
 </launch>

@@ -19,6 +19,7 @@ from cv_bridge import CvBridge
 from sensor_msgs.msg import Image
 
 from softtrack.msg import ActiveConstraint
+from softtrack.ros.xvfb import announced_display
 from softtrack.synthetic import make_sequence
 
 
@@ -30,7 +31,7 @@ def xdotool(display, *args):
 class DefineConstraintTest(unittest.TestCase):
     def test_click_a_polygon(self):
         rospy.init_node("define_constraint_test")
-        display = rospy.get_param("~display")
+        display = announced_display()  # set by xvfb_display.py
         frames = [cv2.resize(f, (640, 360), interpolation=cv2.INTER_AREA) for f in make_sequence(20).frames]
         pub = rospy.Publisher("/camera/image_rect_color", Image, queue_size=2)
         bridge, stop = CvBridge(), threading.Event()

@@ -17,6 +17,7 @@ import rospy
 import rostest
 
 from softtrack.msg import ActiveConstraint
+from softtrack.ros.xvfb import announced_display
 
 
 def tissue_fraction(img):
@@ -28,7 +29,7 @@ def tissue_fraction(img):
 class RvizScreenshotTest(unittest.TestCase):
     def test_screenshot(self):
         rospy.init_node("rviz_screenshot_test")
-        display = rospy.get_param("~display")
+        display = announced_display()  # set by xvfb_display.py
         rospy.wait_for_message("/softtrack/constraint", ActiveConstraint, timeout=90)
         shot = os.path.join(tempfile.mkdtemp(), "rviz.png")
         best = None

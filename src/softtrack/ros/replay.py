@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from softtrack.ros.xvfb import start_xvfb
+
 REPO = Path(__file__).resolve().parents[3]
 
 
@@ -63,7 +65,10 @@ class Processes:
         self.procs = []
 
     def start(self, cmd, **kw):
-        p = subprocess.Popen(cmd, start_new_session=True, **kw)
+        return self.adopt(subprocess.Popen(cmd, start_new_session=True, **kw))
+
+    def adopt(self, p):
+        """Stop ``p`` (started in a session of its own) with the others."""
         self.procs.append(p)
         return p
 
@@ -104,11 +109,12 @@ def run(args) -> int:
     want_rviz = args.command == "demo"
     try:
         if want_rviz and not env.get("DISPLAY"):
-            display = ":%d" % (90 + os.getpid() % 9)
-            procs.start(["Xvfb", display, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            env["DISPLAY"] = display
-            time.sleep(1.5)
+            try:
+                xvfb, env["DISPLAY"] = start_xvfb()  # a free display, ready when this returns
+            except RuntimeError as e:
+                print(f"softtrack {args.command}: {e}", file=sys.stderr)
+                return 2
+            procs.adopt(xvfb)
         launch = ["roslaunch", "softtrack", "dvrk.launch", f"bag:={scene / 'scene.bag'}",
                   f"initial_polygon:={scene / 'polygon.json'}", "rectified:=true",
                   f"rviz:={'true' if want_rviz else 'false'}", f"camera_frame:={camera_frame}",
