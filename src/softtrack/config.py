@@ -35,6 +35,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "scene_recovery": False,
     "exits_are_not_losses": False,
     "reacquire_max_area_change": 0.0,
+    "max_refind_hops": 0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -181,6 +182,13 @@ class TrackerConfig:
     #: scenes keep the AC within 0.5-1.6x of the drawn area (exp5); a camera that zooms in or out
     #: further than the bound needs the AC drawn again to re-find it (tracking follows any zoom).
     reacquire_max_area_change: float = 2.2
+    #: realtime: how many re-finds (re-initializations, scene recoveries) a claimed AC may be away
+    #: from the surgeon's drawing (0 = no bound). Every re-find adds its own error, and its AC's
+    #: templates carried that error into the buffer for the next re-find: over ~1000 re-finds in
+    #: the hour-long soak the AC drifted off the tissue it was drawn on. With a bound, templates
+    #: enter the buffer only from ACs fewer hops away than the bound, and a scene recovery that
+    #: would exceed it is not made (template re-initialization then re-finds the AC from them).
+    max_refind_hops: int = 2
 
     def __post_init__(self) -> None:
         self.validate()
@@ -242,6 +250,8 @@ class TrackerConfig:
         if self.reacquire_max_area_change != 0 and not self.reacquire_max_area_change >= 1.0:
             raise ValueError(f"reacquire_max_area_change must be 0 (off) or >= 1, not "
                              f"{self.reacquire_max_area_change}")
+        if self.max_refind_hops < 0:
+            raise ValueError(f"max_refind_hops must be 0 (no bound) or more, not {self.max_refind_hops}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:
             raise ValueError("lk_levels >= 1, max_trackers >= 3 and buffer_interval >= 1 are required")
 

@@ -9,6 +9,11 @@ constraint (AC) in one past frame, with that frame's AC polygon.  The buffer kee
 * the 3 best re-initializations (highest reliability index),
 * the 3 latest tracking frames with more than 65 % live trackers.
 
+softtrack's realtime mode also bounds how far a template may be from the surgeon's drawing
+(``max_refind_hops``): each template carries the number of re-finds behind its AC, and one as
+many re-finds away as the bound is not kept, so a re-found AC's error cannot compound through
+the buffer.
+
 Which tracking frames may compete for a group depends on how well tracking was going in them: at
 least 85 % live trackers for "most features", 75 % for "strongest response", 65 % for "latest".
 The buffer is not thread-safe: the tracker mutates it from one thread only.
@@ -36,6 +41,9 @@ class Template:
     source: str  #: "surgeon", "tracking" or "reinit"
     reliability: float = 1.0  #: reliability index of the re-initialization that produced it
     mean_top_response: float = 0.0
+    #: re-finds between the surgeon's drawing and the AC this template was taken from (0: the
+    #: drawing itself, or tracking from it without a loss)
+    hops: int = 0
     id: int = field(default_factory=lambda: next(_ids))
 
     @property
@@ -44,11 +52,11 @@ class Template:
 
 
 def make_template(features: FeatureSet, polygon: np.ndarray, frame: int, source: str,
-                  config: TrackerConfig, reliability: float = 1.0) -> Template:
+                  config: TrackerConfig, reliability: float = 1.0, hops: int = 0) -> Template:
     kept = features.strongest(config.max_template_features)
     return Template(features=kept, polygon=np.asarray(polygon, np.float64).copy(), frame=frame,
                     source=source, reliability=reliability,
-                    mean_top_response=features.mean_top_response(config.response_top_n))
+                    mean_top_response=features.mean_top_response(config.response_top_n), hops=hops)
 
 
 class _RankedGroup:
@@ -103,9 +111,17 @@ class ModelBuffer:
         self.__init__(self.config)
         self.surgeon = t
 
+    def admissible(self, t: Template) -> bool:
+        """Whether ``t`` is few enough re-finds from the drawing (``max_refind_hops``) to be kept:
+        a re-find from it is one hop more, and must stay within the bound."""
+        bound = self.config.max_refind_hops
+        return bound <= 0 or t.hops < bound
+
     def offer_tracking(self, t: Template, live_fraction: float) -> List[str]:
         """Offers a tracking frame's template; returns the groups that took it."""
         c, taken = self.config, []
+        if not self.admissible(t):
+            return taken
         if live_fraction >= c.buffer_features_live and self.most_features.offer(t):
             taken.append("most_features")
         if live_fraction >= c.buffer_response_live and self.strongest.offer(t):
@@ -116,7 +132,7 @@ class ModelBuffer:
 
     def offer_reinit(self, t: Template) -> bool:
         """Offers the template of a successful re-initialization (scored by its reliability)."""
-        return self.best_reinit.offer(t)
+        return self.admissible(t) and self.best_reinit.offer(t)
 
     def groups(self) -> Dict[str, List[Template]]:
         return {

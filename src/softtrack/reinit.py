@@ -49,6 +49,8 @@ class ReinitOutcome:
     template: Optional[Template] = None  #: the buffer template made from an accepted outcome
     ms: float = 0.0  #: wall time of the whole re-initialization (detection to hand-over)
     frame: int = -1  #: the frame it was computed on
+    #: re-finds between the surgeon's drawing and this AC: one more than the template(s) it came from
+    hops: int = 0
 
     @property
     def accepted(self) -> bool:
@@ -171,8 +173,10 @@ def features_inside(frame: FeatureSet, polygon: np.ndarray, shape: Tuple[int, in
 
 
 def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, config: TrackerConfig
-                   ) -> Tuple[Optional[np.ndarray], float, str]:
-    best = (None, 0.0, 0, "no template had enough matches in the cluster")
+                   ) -> Tuple[Optional[np.ndarray], float, str, Optional[Template]]:
+    """The polygon of the template with the most RANSAC inliers among the cluster's matches,
+    mapped into the frame; its inlier fraction; "ok" or why not; that template."""
+    best = (None, 0.0, 0, "no template had enough matches in the cluster", None)
     offset = 0
     for m in matches:
         sel = in_cluster[offset:offset + len(m.frame_points)]
@@ -187,11 +191,11 @@ def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, confi
         if n_in < config.min_reinit_inliers or n_in <= best[2]:
             continue
         if not geometry.is_plausible_quad_warp(h, m.template.polygon, config.max_area_change):
-            best = best if best[0] is not None else (None, 0.0, best[2], "implausible homography")
+            best = best if best[0] is not None else (None, 0.0, best[2], "implausible homography", None)
             continue
         poly = geometry.transform_points(h, m.template.polygon)
-        best = (poly, n_in / float(sel.sum()), n_in, "ok")
-    return best[0], best[1], best[3]
+        best = (poly, n_in / float(sel.sum()), n_in, "ok", m.template)
+    return best[0], best[1], best[3], best[4]
 
 
 def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequence[Template],
@@ -211,11 +215,16 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
     shape = frame.gray.shape
 
     if config.reinit_method == "homography":
-        poly, reliability, reason = _by_homography(matches, in_cluster, config)
+        poly, reliability, reason, source = _by_homography(matches, in_cluster, config)
         if poly is None:
             return ReinitOutcome(None, 0.0, reason, cluster_points=cluster)
         mask = geometry.polygon_mask(poly, shape)
+        hops = source.hops + 1
     else:
+        # the hull pools every template's matches in the cluster: as far as the farthest of them
+        offsets = np.cumsum([0] + [len(m.frame_points) for m in matches])
+        hops = 1 + max(m.template.hops for m, a, b in zip(matches, offsets[:-1], offsets[1:])
+                       if in_cluster[a:b].any())
         if len(cluster) < 3:
             return ReinitOutcome(None, 0.0, "cluster too small for a hull", cluster_points=cluster)
         hull = cv2.convexHull(cluster.astype(np.float32)).reshape(-1, 2)
@@ -236,4 +245,4 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
         return ReinitOutcome(None, reliability, f"only {len(inside)} features inside the new AC",
                              mask=mask, cluster_points=cluster)
     return ReinitOutcome(poly, reliability, "ok", tracker_points=inside.points,
-                         tracker_features=inside, mask=mask, cluster_points=cluster)
+                         tracker_features=inside, mask=mask, cluster_points=cluster, hops=hops)

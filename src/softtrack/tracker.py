@@ -60,6 +60,8 @@ class TrackResult:
     ms: float  #: processing time of this frame
     frame: int  #: index of the frame (0 = the init frame)
     reinit_count: int = 0  #: accepted re-initializations so far
+    #: re-finds between the surgeon's drawing and the claimed AC (None when none is claimed)
+    refind_hops: Optional[int] = None
 
     def to_json(self) -> dict:
         return {
@@ -72,6 +74,7 @@ class TrackResult:
                                     else round(float(self.tracker_reliability), 4)),
             "trackers": int(self.trackers),
             "ms": round(float(self.ms), 3),
+            "refind_hops": self.refind_hops,
         }
 
 
@@ -102,6 +105,7 @@ class _Track:
     polygon: np.ndarray  #: AC in the current frame
     reliability: float
     h: Optional[np.ndarray] = None  #: homography reference frame -> current frame
+    hops: int = 0  #: re-finds between the surgeon's drawing and this AC
 
 
 class Tracker:
@@ -126,6 +130,7 @@ class Tracker:
                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
         self._worker: Optional[_Worker] = None
         self._scene: Optional[SceneMotion] = None
+        self._scene_hops = 1  #: hops of an AC the scene recovery would claim
         #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
         #: scene-motion check compares with, from before an occluder reached the AC
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
@@ -262,7 +267,8 @@ class Tracker:
             return self._result(t0, claim=True)
         self._phase = REINIT
         self._track = None
-        if self.config.scene_recovery and last_good is not None:
+        self._scene_hops = track.hops + 1 if track is not None else 1
+        if self.config.scene_recovery and last_good is not None and self._within_hops(self._scene_hops):
             self._scene = SceneMotion(self._prev.gray, last_good, self.config,
                                       appearance=self._clean_appearance(track, last_h),
                                       mask=tissue_mask(self._prev.color, self.config))
@@ -309,10 +315,15 @@ class Tracker:
         pts = corner_points(p.gray, mask, self.config.max_trackers)
         if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
             return False
-        self._start_track(pts, pred.polygon, pred.score)
+        self._start_track(pts, pred.polygon, pred.score, hops=self._scene_hops)
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
+
+    def _within_hops(self, hops: int) -> bool:
+        """Whether an AC ``hops`` re-finds from the drawing may be claimed (``max_refind_hops``)."""
+        bound = self.config.max_refind_hops
+        return bound <= 0 or hops <= bound
 
     def _drawn_area(self) -> float:
         """The AC's area as the surgeon drew it (0 before init)."""
@@ -333,13 +344,14 @@ class Tracker:
                 f"drawn with (bound {self.config.reacquire_max_area_change}x)")
 
     # ---------------------------------------------------------------------------- tracking
-    def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float) -> None:
+    def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float,
+                     hops: int = 0) -> None:
         pts = np.asarray(points, np.float32).reshape(-1, 2)
         if len(pts) > self.config.max_trackers:
             pts = pts[:self.config.max_trackers]
         self._track = _Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(),
                              n_started=len(pts), ref_anchor=pts.mean(axis=0), polygon=polygon.copy(),
-                             reliability=reliability)
+                             reliability=reliability, hops=hops)
         self._last_area = geometry.polygon_area(polygon)
 
     def _step(self, p: Processed) -> bool:
@@ -417,9 +429,9 @@ class Tracker:
     def _adopt(self, outcome: ReinitOutcome, p: Processed) -> None:
         """Thesis mode: the re-initialized AC becomes the tracked one, and enters the buffer."""
         self._reinit_count += 1
-        self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability)
+        self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops)
         self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
-                                               "reinit", self.config, outcome.reliability))
+                                               "reinit", self.config, outcome.reliability, outcome.hops))
         self._phase = TRACKING
 
     def _record(self, outcome: ReinitOutcome) -> None:
@@ -445,14 +457,16 @@ class Tracker:
         live = len(tr.points) / max(1, tr.n_started)
         if live <= cfg.buffer_latest_live:
             return
+        if self.config.max_refind_hops > 0 and tr.hops >= self.config.max_refind_hops:
+            return  # the buffer would refuse it (ModelBuffer.admissible): spare the extraction
         if synchronous:
-            t = template_from_frame(self._detector, p, tr.polygon, self._frame, cfg)
+            t = template_from_frame(self._detector, p, tr.polygon, self._frame, cfg, tr.hops)
             if t is not None:
                 self.buffer.offer_tracking(t, live)
         else:
             worker = self._worker  # None once closed from another thread
             if worker is not None:
-                worker.submit_template(self._frame, p, tr.polygon.copy(), live)
+                worker.submit_template(self._frame, p, tr.polygon.copy(), live, tr.hops)
 
     def _result(self, t0: float, claim: bool) -> TrackResult:
         tr = self._track
@@ -467,6 +481,7 @@ class Tracker:
             ms=(time.perf_counter() - t0) * 1000.0,
             frame=self._frame,
             reinit_count=self._reinit_count,
+            refind_hops=tr.hops if has else None,
         )
 
 
@@ -483,13 +498,13 @@ def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
 
 
 def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
-                        config: TrackerConfig) -> Optional[Template]:
-    """A tracking frame's template: the features inside the AC."""
+                        config: TrackerConfig, hops: int = 0) -> Optional[Template]:
+    """A tracking frame's template: the features inside the AC (``hops`` re-finds from the drawing)."""
     features = detect(detector, feature_image(p, config), geometry.polygon_mask(polygon, p.gray.shape),
                       config.max_template_features)
     if len(features) < config.min_trackers:
         return None
-    return make_template(features, polygon, frame, "tracking", config)
+    return make_template(features, polygon, frame, "tracking", config, hops=hops)
 
 
 class _Worker:
@@ -532,9 +547,9 @@ class _Worker:
             self._reinit_running = False
             self._log.clear()
 
-    def submit_template(self, frame, p, polygon, live):
+    def submit_template(self, frame, p, polygon, live, hops):
         with self._cv:
-            self._template_job = (frame, p, polygon, live)
+            self._template_job = (frame, p, polygon, live, hops)
             self._cv.notify()
 
     def log_frame(self, frame, gray):
@@ -595,8 +610,8 @@ class _Worker:
                 if kind == "reinit":
                     self._do_reinit(job, detector, lk)
                 else:
-                    frame, p, polygon, live = job
-                    t = template_from_frame(detector, p, polygon, frame, cfg)
+                    frame, p, polygon, live, hops = job
+                    t = template_from_frame(detector, p, polygon, frame, cfg, hops)
                     if t is not None:
                         with self._cv:
                             self._templates_done.append((t, live))
@@ -615,11 +630,12 @@ class _Worker:
         track, frame_at, gray_at = None, frame, p.gray
         if outcome.accepted:
             outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,
-                                             "reinit", cfg, outcome.reliability)
+                                             "reinit", cfg, outcome.reliability, outcome.hops)
             pts = outcome.tracker_points.astype(np.float32)[:cfg.max_trackers]
             track = _Track(ref_points=pts.copy(), ref_polygon=outcome.polygon.copy(), points=pts.copy(),
                            n_started=len(pts), ref_anchor=pts.mean(axis=0),
-                           polygon=outcome.polygon.copy(), reliability=outcome.reliability)
+                           polygon=outcome.polygon.copy(), reliability=outcome.reliability,
+                           hops=outcome.hops)
             # catch up: follow the trackers through the frames logged since `frame`
             while True:
                 with self._cv:

@@ -109,3 +109,21 @@ def test_corners_cropped_to_the_mask_are_opencvs_corners():
     assert len(got) == len(expected) > 50
     assert np.allclose(np.sort(got, axis=0), np.sort(expected, axis=0))
     assert len(shi_tomasi_corners(gray, 150, 5, np.zeros_like(gray))) == 0
+
+
+def test_model_buffer_keeps_only_templates_fewer_hops_away_than_the_bound():
+    from dataclasses import replace
+
+    def hops(t, n):
+        return replace(t, hops=n, id=t.id + 10_000 * n)
+
+    buf = ModelBuffer(CFG.replace(max_refind_hops=2))
+    buf.set_surgeon(_template(50, 1.0, 0))
+    assert buf.offer_tracking(hops(_template(500, 9.0, 1), 1), 0.9)  # one re-find away: kept
+    assert buf.offer_tracking(hops(_template(900, 99.0, 2), 2), 0.9) == []  # as far as the bound
+    assert not buf.offer_reinit(hops(_template(900, 99.0, 3), 2))
+    assert buf.offer_reinit(hops(_template(60, 1.0, 4), 1))
+    assert sorted(t.hops for t in buf.templates()) == [0, 1, 1]
+    unbounded = ModelBuffer(CFG.replace(max_refind_hops=0))
+    assert unbounded.offer_tracking(hops(_template(500, 9.0, 1), 7), 0.9)
+    assert unbounded.offer_reinit(hops(_template(60, 1.0, 4), 7))

@@ -297,3 +297,61 @@ def test_reacquire_bound_is_realtime_only_and_checked():
     assert TrackerConfig().reacquire_max_area_change > 1.0
     with pytest.raises(ValueError, match="reacquire_max_area_change"):
         TrackerConfig(reacquire_max_area_change=0.5)
+
+
+@pytest.fixture(scope="module")
+def three_blackouts():
+    """Three black-outs, the view jumping after each: three re-finds in a row."""
+    from softtrack.synthetic import make_sequence, Motion
+
+    return make_sequence(100, Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0), (60, -40.0, 20.0),
+                                                            (90, 30.0, -25.0)]),
+                         blackouts=[(25, 30), (55, 60), (85, 90)])
+
+
+@pytest.mark.parametrize("bound", [1, 0])
+def test_refinds_stay_within_the_hop_bound(three_blackouts, bound):
+    """Each black-out is one re-find. Without a bound (0) the third AC is three re-finds from the
+    drawing (scene recovery from scene recovery); with a bound of 1 every claimed AC is at most one
+    re-find away (re-found from the drawing's templates), is still re-found after each black-out,
+    and no template of a re-found AC enters the buffer."""
+    seq = three_blackouts
+    tr, results = run(seq, "realtime", pace=0.03, max_refind_hops=bound)
+    hops = [r.refind_hops for r in results]
+    assert hops[0] == 0 and all(h is None for h, r in zip(hops, results) if r.polygon is None)
+    for start, end in ((30, 55), (60, 85), (90, 100)):  # re-found after each black-out, and right
+        back = [i for i in range(start, end) if results[i].polygon is not None]
+        assert back and back[0] <= start + 8, f"not re-found after frame {start}: {back[:3]}"
+        assert min(polygon_jaccard(results[i].polygon, seq.truth[i]) for i in back) >= 0.85
+    claimed = [h for h in hops if h is not None]
+    if bound:
+        assert max(claimed) == 1, sorted(set(claimed))
+        assert all(t.hops == 0 for t in tr.buffer.templates())
+    else:
+        assert max(claimed) >= 3, sorted(set(claimed))
+
+
+def test_a_reinitialized_ac_is_one_hop_beyond_its_template(blackout_sequence):
+    """reinitialize() counts hops from the template whose homography placed the AC."""
+    from dataclasses import replace
+
+    from softtrack.features import detect
+    from softtrack.preprocess import feature_image, preprocess
+
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    tr.init(seq.frames[0], seq.polygon)
+    surgeon = replace(tr.buffer.surgeon, hops=4)
+    p = preprocess(seq.frames[35], tr.config)
+    features = detect(tr._detector, feature_image(p, tr.config), None, tr.config.max_frame_features)
+    outcome = reinit.reinitialize(p, features, [surgeon], tr._last_area, tr.config)
+    tr.close()
+    assert outcome.accepted, outcome.reason
+    assert outcome.hops == 5
+
+
+def test_hop_bound_is_realtime_only_and_checked():
+    assert TrackerConfig.preset("thesis").max_refind_hops == 0
+    assert TrackerConfig().max_refind_hops >= 1
+    with pytest.raises(ValueError, match="max_refind_hops"):
+        TrackerConfig(max_refind_hops=-1)
