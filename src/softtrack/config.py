@@ -193,6 +193,11 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         self.validate()
 
+    def refind_allowed(self, hops: int) -> bool:
+        """Whether an AC ``hops`` re-finds from the surgeon's drawing may be claimed
+        (``max_refind_hops``; the buffer and the tracker both ask this)."""
+        return self.max_refind_hops <= 0 or hops <= self.max_refind_hops
+
     # ------------------------------------------------------------------------------------------
     @classmethod
     def preset(cls, mode: str, **overrides: Any) -> "TrackerConfig":

@@ -114,8 +114,7 @@ class ModelBuffer:
     def admissible(self, t: Template) -> bool:
         """Whether ``t`` is few enough re-finds from the drawing (``max_refind_hops``) to be kept:
         a re-find from it is one hop more, and must stay within the bound."""
-        bound = self.config.max_refind_hops
-        return bound <= 0 or t.hops < bound
+        return self.config.refind_allowed(t.hops + 1)
 
     def offer_tracking(self, t: Template, live_fraction: float) -> List[str]:
         """Offers a tracking frame's template; returns the groups that took it."""

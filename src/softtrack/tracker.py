@@ -268,7 +268,7 @@ class Tracker:
         self._phase = REINIT
         self._track = None
         self._scene_hops = track.hops + 1 if track is not None else 1
-        if self.config.scene_recovery and last_good is not None and self._within_hops(self._scene_hops):
+        if self.config.scene_recovery and last_good is not None and self.config.refind_allowed(self._scene_hops):
             self._scene = SceneMotion(self._prev.gray, last_good, self.config,
                                       appearance=self._clean_appearance(track, last_h),
                                       mask=tissue_mask(self._prev.color, self.config))
@@ -319,11 +319,6 @@ class Tracker:
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
-
-    def _within_hops(self, hops: int) -> bool:
-        """Whether an AC ``hops`` re-finds from the drawing may be claimed (``max_refind_hops``)."""
-        bound = self.config.max_refind_hops
-        return bound <= 0 or hops <= bound
 
     def _drawn_area(self) -> float:
         """The AC's area as the surgeon drew it (0 before init)."""
@@ -457,7 +452,7 @@ class Tracker:
         live = len(tr.points) / max(1, tr.n_started)
         if live <= cfg.buffer_latest_live:
             return
-        if self.config.max_refind_hops > 0 and tr.hops >= self.config.max_refind_hops:
+        if not cfg.refind_allowed(tr.hops + 1):
             return  # the buffer would refuse it (ModelBuffer.admissible): spare the extraction
         if synchronous:
             t = template_from_frame(self._detector, p, tr.polygon, self._frame, cfg, tr.hops)
