@@ -17,9 +17,11 @@ def failures(results_dir):
         for case in root.iter("testcase"):
             for kind in ("failure", "error"):
                 for item in case.findall(kind):
-                    # a traceback's last line is the assertion; a message attribute says the rest
+                    # rosunit writes the exception's message first, then the traceback, whose last
+                    # line is the failed statement; pytest and gtest put the message in an attribute
                     lines = [l.strip() for l in (item.text or "").splitlines() if l.strip()]
-                    text = " ".join(((item.get("message") or "") + " " + (lines[-1] if lines else "")).split())
+                    parts = [item.get("message") or ""] + lines[:1] + lines[-1:] * (len(lines) > 1)
+                    text = " ".join(" | ".join(p for p in parts if p).split())
                     yield f"{path.name}: {case.get('classname', '')}.{case.get('name', '')} {kind}: {text[:400]}"
 
 

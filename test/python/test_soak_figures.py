@@ -100,3 +100,17 @@ def test_an_unwritable_output_is_refused_before_the_run(tmp_path):
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip().startswith("softtrack soak: cannot write") and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_right_offset_beyond_one_period_is_refused_before_the_run():
+    """At 125 Hz a period is 8 ms: a right camera stamped 9 ms late would be paired with the next
+    left image, so the run is refused in one line before anything starts."""
+    import subprocess
+    import sys
+
+    for extra in (["--rate", "125", "--right-offset-ms", "9"], ["--rate", "0"], ["--right-offset-ms", "-1"]):
+        r = subprocess.run([sys.executable, "-m", "softtrack.ros.soak", *extra],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().startswith("softtrack soak: --rate must be") and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1

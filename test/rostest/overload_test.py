@@ -2,7 +2,7 @@
 # (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
 """rostest: the whole pipeline (dvrk.launch, included by overload.test and soak_short.test) under input
 at more than twice the rate it answers at, driven by softtrack.ros.soak: a simulator scene's stereo
-frames published ping-pong at the test's rate (100 Hz in overload.test, 50 Hz in soak_short.test;
+frames published ping-pong at the test's rate (125 Hz in overload.test, 50 Hz in soak_short.test;
 1280x720) with fresh stamps, camera_infos and the tool tip's tf.
 
 Asserts the soak's criteria (softtrack.ros.soak.judge) with the bounds given as the test's private
@@ -17,7 +17,7 @@ import rostest
 from softtrack.ros import soak
 
 #: test parameter -> soak option; their values are in the .test files, with the reasons
-OPTIONS = ("rate", "video_minutes", "warmup_minutes", "fault_every", "memory_window_s", "max_memory_growth",
+OPTIONS = ("rate", "right_offset_ms", "video_minutes", "warmup_minutes", "fault_every", "memory_window_s", "max_memory_growth",
            "memory_floor_mb", "max_p99_ms", "latency_ratio", "latency_slack_ms", "min_valid_ratio",
            "min_jaccard", "max_unaccounted", "max_unaccounted_pct")
 

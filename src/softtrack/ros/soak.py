@@ -456,7 +456,7 @@ class Soak:
         from sensor_msgs.msg import Image
 
         stamp = genpy.Time(stamp_ns // 10 ** 9, stamp_ns % 10 ** 9)
-        right_ns = stamp_ns + 4_000_000  # as in the simulator's bags
+        right_ns = stamp_ns + int(round(self.args.right_offset_ms * 1e6))
         right_stamp = genpy.Time(right_ns // 10 ** 9, right_ns % 10 ** 9)
         if frame.tf is not None:
             frame.tf.transforms[0].header.stamp = stamp
@@ -820,6 +820,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", default="exp5")
     ap.add_argument("--frames", type=int, default=250, help="frames to simulate when the scene is missing")
     ap.add_argument("--rate", type=float, default=50.0, help="input rate, Hz (video is 25 Hz)")
+    ap.add_argument("--right-offset-ms", type=float, default=4.0,
+                    help="the right camera's stamp after the left's (4 ms as in the simulator's bags; the "
+                         "synchronizer's max_stamp_difference must be at least this and below one period "
+                         "minus this, so a faster --rate needs a smaller offset)")
     ap.add_argument("--video-minutes", type=float, default=60.0)
     ap.add_argument("--warmup-minutes", type=float, default=5.0)
     ap.add_argument("--faults", action="store_true", help="inject faults (pause, bad pair, force_reinit)")
@@ -883,6 +887,10 @@ def main(argv=None) -> int:
             k: v for k, v in summary["args"].items() if k not in ("table", "table_every")}})))
         print_minutes(summary, args.table_every)
         return 0
+    if args.rate <= 0 or not 0 <= args.right_offset_ms < 1000.0 / args.rate:
+        print(f"softtrack soak: --rate must be > 0 and --right-offset-ms in [0, one period); got "
+              f"{args.rate} Hz and {args.right_offset_ms} ms", file=sys.stderr)
+        return 2
     for out in (args.json, args.answers):  # refused now, not after half an hour of run
         if out:
             try:
