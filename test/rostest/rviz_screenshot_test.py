@@ -16,6 +16,8 @@ import numpy as np
 import rospy
 import rostest
 
+from sensor_msgs.msg import PointCloud2
+
 from softtrack.msg import ActiveConstraint
 from softtrack.ros.xvfb import announced_display
 
@@ -30,7 +32,20 @@ class RvizScreenshotTest(unittest.TestCase):
     def test_screenshot(self):
         rospy.init_node("rviz_screenshot_test")
         display = announced_display()  # set by xvfb_display.py
-        rospy.wait_for_message("/softtrack/constraint", ActiveConstraint, timeout=90)
+        clouds = []  # the dense clouds published while the screenshots are taken: a failure says
+        rospy.Subscriber("/jhu_daVinci/points2", PointCloud2, lambda m: clouds.append(m.header.stamp),
+                         queue_size=1, buff_size=2 ** 25, tcp_nodelay=True)
+        # a valid constraint, not the first message: the tracker says "waiting" before the bag plays
+        # (16 s of it at this rate), and shots taken then see no cloud (CI, 13 Dec 2026)
+        deadline = time.time() + 90.0
+        while True:
+            try:
+                msg = rospy.wait_for_message("/softtrack/constraint", ActiveConstraint,
+                                             timeout=max(1.0, deadline - time.time()))
+            except rospy.ROSException:
+                self.fail("no valid ActiveConstraint within 90 s")
+            if msg.valid:
+                break
         shot = os.path.join(tempfile.mkdtemp(), "rviz.png")
         best = None
         for _ in range(20):  # rviz needs a few seconds to draw the first cloud on llvmpipe
@@ -51,7 +66,8 @@ class RvizScreenshotTest(unittest.TestCase):
         self.assertGreater(float(img.std()), 5.0, "the screen is blank")
         self.assertGreater(best[0], 20.0, "the overlay panel is blank")
         self.assertGreater(best[1], 0.2, "no tissue in the overlay panel")
-        self.assertGreater(best[2], 0.1, "no dense cloud in the 3D view")
+        self.assertGreater(best[2], 0.1, f"no dense cloud in the 3D view ({len(clouds)} dense clouds "
+                                         f"were published meanwhile)")
 
 
 if __name__ == "__main__":
