@@ -174,9 +174,14 @@ def features_inside(frame: FeatureSet, polygon: np.ndarray, shape: Tuple[int, in
 
 def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, config: TrackerConfig
                    ) -> Tuple[Optional[np.ndarray], float, str, Optional[Template]]:
-    """The polygon of the template with the most RANSAC inliers among the cluster's matches,
-    mapped into the frame; its inlier fraction; "ok" or why not; that template."""
-    best = (None, 0.0, 0, "no template had enough matches in the cluster", None)
+    """The polygon of the best template among the cluster's matches, mapped into the frame by its
+    RANSAC homography; its inlier fraction; "ok" or why not; that template.
+
+    The best template has the most inliers, unless one fewer re-finds from the surgeon's drawing
+    has at least ``fewer_hops_inlier_share`` of that count: its polygon carries fewer re-finds'
+    errors (the surgeon's own, none)."""
+    candidates = []  # (hops, inliers, polygon, inlier fraction, template)
+    reason = "no template had enough matches in the cluster"
     offset = 0
     for m in matches:
         sel = in_cluster[offset:offset + len(m.frame_points)]
@@ -188,14 +193,19 @@ def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, confi
         if h is None:
             continue
         n_in = int(inl.sum())
-        if n_in < config.min_reinit_inliers or n_in <= best[2]:
+        if n_in < config.min_reinit_inliers:
             continue
         if not geometry.is_plausible_quad_warp(h, m.template.polygon, config.max_area_change):
-            best = best if best[0] is not None else (None, 0.0, best[2], "implausible homography", None)
+            reason = "implausible homography"
             continue
-        poly = geometry.transform_points(h, m.template.polygon)
-        best = (poly, n_in / float(sel.sum()), n_in, "ok", m.template)
-    return best[0], best[1], best[3], best[4]
+        candidates.append((m.template.hops, n_in, geometry.transform_points(h, m.template.polygon),
+                           n_in / float(sel.sum()), m.template))
+    if not candidates:
+        return None, 0.0, reason, None
+    most = max(c[1] for c in candidates)
+    close = [c for c in candidates if c[1] >= config.fewer_hops_inlier_share * most]
+    hops, _, poly, fraction, template = min(close, key=lambda c: (c[0], -c[1]))
+    return poly, fraction, "ok", template
 
 
 def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequence[Template],

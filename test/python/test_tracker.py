@@ -7,7 +7,7 @@ import pytest
 
 from softtrack import reinit
 from softtrack.config import TrackerConfig
-from softtrack.geometry import polygon_centroid, polygon_jaccard, polygon_mask
+from softtrack.geometry import polygon_area, polygon_centroid, polygon_jaccard, polygon_mask
 from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker
 
 
@@ -350,8 +350,44 @@ def test_a_reinitialized_ac_is_one_hop_beyond_its_template(blackout_sequence):
     assert outcome.hops == 5
 
 
+@pytest.mark.parametrize("share", [1.0, 0.7])
+def test_reinitialization_prefers_the_template_fewer_hops_away(blackout_sequence, share):
+    """Of two templates that both place the AC, one two re-finds away (its polygon a fifth too
+    large, as in the hour-long soak's tenth run) and the surgeon's with 85 % of its features, the
+    surgeon's wins when fewer_hops_inlier_share lets its inliers suffice, the other otherwise."""
+    from dataclasses import replace
+
+    from softtrack.features import FeatureSet, detect
+    from softtrack.preprocess import feature_image, preprocess
+
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime", fewer_hops_inlier_share=share))
+    tr.init(seq.frames[0], seq.polygon)
+    surgeon = tr.buffer.surgeon
+    f = surgeon.features
+    k = int(0.85 * len(f))
+    drawn = replace(surgeon, features=FeatureSet(f.points[:k], f.responses[:k], f.descriptors[:k]))
+    centre = surgeon.polygon.mean(axis=0)
+    grown = replace(surgeon, hops=2, polygon=centre + (surgeon.polygon - centre) * np.sqrt(1.2))
+    p = preprocess(seq.frames[35], tr.config)
+    features = detect(tr._detector, feature_image(p, tr.config), None, tr.config.max_frame_features)
+    outcome = reinit.reinitialize(p, features, [grown, drawn], tr._last_area, tr.config)
+    tr.close()
+    assert outcome.accepted, outcome.reason
+    truth_area = polygon_area(seq.truth[35]) * tr.config.scale ** 2
+    if share < 1.0:
+        assert outcome.hops == 1
+        assert polygon_area(outcome.polygon) / truth_area == pytest.approx(1.0, abs=0.1)
+    else:
+        assert outcome.hops == 3
+        assert polygon_area(outcome.polygon) / truth_area == pytest.approx(1.2, abs=0.1)
+
+
 def test_hop_bound_is_realtime_only_and_checked():
     assert TrackerConfig.preset("thesis").max_refind_hops == 0
     assert TrackerConfig().max_refind_hops >= 1
     with pytest.raises(ValueError, match="max_refind_hops"):
         TrackerConfig(max_refind_hops=-1)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="fewer_hops_inlier_share"):
+            TrackerConfig(fewer_hops_inlier_share=bad)
