@@ -138,11 +138,33 @@ class SceneMotion:
         if visible < cfg.scene_min_visible or not geometry.is_plausible_quad_warp(
                 self.h, self.ref_polygon, cfg.max_area_change):
             return Prediction(poly, 0.0, visible, False)
-        warped = cv2.warpPerspective(self.ref_smooth, self.h @ self.h_appearance, self.size,
-                                     flags=cv2.INTER_LINEAR, borderValue=-1.0)
-        mask[warped < 0] = 0
-        score = matched_block_fraction(_smooth(gray), warped, mask, cfg.scene_block, cfg.scene_block_ncc)
+        score = appearance_score(gray, self.ref_smooth, self.h @ self.h_appearance, mask, cfg.scene_block,
+                                 cfg.scene_block_ncc)
         return Prediction(poly, score, visible, score >= cfg.scene_min_matched)
+
+
+#: beyond the Gaussian's radius (6 px for sigma 2): a crop blurred alone equals the whole image
+#: blurred, inside the AC
+_BLUR_MARGIN = 8
+
+
+def appearance_score(gray: np.ndarray, ref_smooth: np.ndarray, h: np.ndarray, mask: np.ndarray,
+                     block: int, ncc_min: float) -> float:
+    """matched_block_fraction of ``gray`` and the blurred reference warped by ``h``, over ``mask``
+    (pixels the reference does not cover excluded). Computed on the mask's bounding box only: the
+    whole frame's blur and warp were two thirds of the check's 4 ms at 640x360, every frame the AC
+    is lost."""
+    x, y, w, hgt = cv2.boundingRect(mask)
+    if w == 0 or hgt == 0:
+        return 0.0
+    x0, y0 = max(0, x - _BLUR_MARGIN), max(0, y - _BLUR_MARGIN)
+    x1, y1 = min(gray.shape[1], x + w + _BLUR_MARGIN), min(gray.shape[0], y + hgt + _BLUR_MARGIN)
+    to_crop = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    warped = cv2.warpPerspective(ref_smooth, to_crop @ h, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+                                 borderValue=-1.0)
+    sub_mask = mask[y0:y1, x0:x1].copy()
+    sub_mask[warped < 0] = 0
+    return matched_block_fraction(_smooth(gray[y0:y1, x0:x1]), warped, sub_mask, block, ncc_min)
 
 
 def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,

@@ -1,0 +1,44 @@
+"""softtrack.scene_motion: the appearance check of an AC predicted from the scene's motion."""
+import cv2
+import numpy as np
+
+from softtrack import geometry
+from softtrack.scene_motion import _smooth, appearance_score, matched_block_fraction
+
+
+def whole_frame_score(gray, ref_smooth, h, mask, block=16, ncc_min=0.7):
+    """The check as first written: the whole frame blurred and warped."""
+    warped = cv2.warpPerspective(ref_smooth, h, (gray.shape[1], gray.shape[0]), flags=cv2.INTER_LINEAR,
+                                 borderValue=-1.0)
+    mask = mask.copy()
+    mask[warped < 0] = 0
+    return matched_block_fraction(_smooth(gray), warped, mask, block, ncc_min)
+
+
+def test_the_cropped_check_equals_the_whole_frame_one():
+    """On the AC's bounding box only (3x faster at 640x360), with the same score, for ACs inside the
+    image, across its borders and partly outside what the reference covers."""
+    rng = np.random.default_rng(1)
+    scores = []
+    for _ in range(60):
+        base = cv2.GaussianBlur((rng.random((360, 640)) * 255).astype(np.uint8), (7, 7), 0)
+        h = np.array([[1 + rng.normal(0, .03), rng.normal(0, .02), rng.normal(0, 15)],
+                      [rng.normal(0, .02), 1 + rng.normal(0, .03), rng.normal(0, 15)],
+                      [rng.normal(0, 1e-4), rng.normal(0, 1e-4), 1.0]])
+        gray = cv2.warpPerspective(base, h, (640, 360))
+        gray = cv2.add(gray, np.clip(rng.random(gray.shape) * rng.uniform(0, 400), 0, 255).astype(np.uint8))
+        corner = rng.uniform([-60, -40], [600, 340])
+        poly = np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * rng.uniform(30, 200, 2) + corner
+        mask = geometry.polygon_mask(geometry.transform_points(h, poly), gray.shape)
+        ref = _smooth(base)
+        expected = whole_frame_score(gray, ref, h, mask)
+        assert appearance_score(gray, ref, h, mask, 16, 0.7) == expected
+        scores.append(expected)
+    # the cases span the check's range: a test of 0 == 0 would prove nothing
+    assert min(scores) == 0.0 and max(scores) == 1.0
+    assert any(0.0 < s < 1.0 for s in scores)
+
+
+def test_an_empty_mask_scores_zero():
+    gray = np.zeros((360, 640), np.uint8)
+    assert appearance_score(gray, _smooth(gray), np.eye(3), np.zeros_like(gray), 16, 0.7) == 0.0
