@@ -204,7 +204,7 @@ def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, confi
         return None, 0.0, reason, None
     most = max(c[1] for c in candidates)
     close = [c for c in candidates if c[1] >= config.fewer_hops_inlier_share * most]
-    hops, _, poly, fraction, template = min(close, key=lambda c: (c[0], -c[1]))
+    _, _, poly, fraction, template = min(close, key=lambda c: (c[0], -c[1]))
     return poly, fraction, "ok", template
 
 

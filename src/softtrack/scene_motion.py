@@ -34,8 +34,15 @@ class Prediction:
     accepted: bool
 
 
+#: the blur before the appearance check's correlations
+_SMOOTH_SIGMA = 2.0
+#: beyond the blur's radius (OpenCV sizes an 8-bit image's Gaussian at 3 sigma: 6 px), so that a crop
+#: blurred alone equals the whole image blurred, inside the AC
+_BLUR_MARGIN = int(round(3 * _SMOOTH_SIGMA)) + 2
+
+
 def _smooth(gray: np.ndarray) -> np.ndarray:
-    return cv2.GaussianBlur(gray, (0, 0), 2.0).astype(np.float32)
+    return cv2.GaussianBlur(gray, (0, 0), _SMOOTH_SIGMA).astype(np.float32)
 
 
 def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -62,7 +69,6 @@ class SceneMotion:
         else:
             self.ref_smooth, self.h_appearance = _smooth(gray), np.eye(3)
         self.ref_polygon = polygon.copy()
-        self.size = (gray.shape[1], gray.shape[0])
         pts = self._corners(gray, mask)
         self.ref_points, self.points = pts.copy(), pts.copy()
         self.prev = gray
@@ -141,11 +147,6 @@ class SceneMotion:
         score = appearance_score(gray, self.ref_smooth, self.h @ self.h_appearance, mask, cfg.scene_block,
                                  cfg.scene_block_ncc)
         return Prediction(poly, score, visible, score >= cfg.scene_min_matched)
-
-
-#: beyond the Gaussian's radius (6 px for sigma 2): a crop blurred alone equals the whole image
-#: blurred, inside the AC
-_BLUR_MARGIN = 8
 
 
 def appearance_score(gray: np.ndarray, ref_smooth: np.ndarray, h: np.ndarray, mask: np.ndarray,
