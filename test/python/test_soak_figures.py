@@ -114,3 +114,20 @@ def test_a_right_offset_beyond_one_period_is_refused_before_the_run():
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip().startswith("softtrack soak: --rate must be") and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_constraints_lost_on_the_way_to_the_driver_close_the_trackers_books():
+    """CI, 13 Dec 2026, 125 Hz: the tracker node processed 3377 frames and 3370 constraints came
+    back, none bad: 7 were lost between its publisher and the busy driver. Counted as header.seq
+    gaps they close the books; uncounted, the run fails."""
+    from softtrack.ros.soak import judge, parser, tracker_books_difference
+
+    args = parser().parse_args(["--max-unaccounted", "2", "--max-unaccounted-pct", "0"])
+    s = healthy_summary()
+    acc = s["accounting"]
+    acc.update(tracker_received=3377, answered=3370, constraints_lost_in_transport=7)
+    acc["lost_by_stage"]["tracker (processed, no constraint)"] = 7
+    assert tracker_books_difference(acc) == 0 and judge(s, args) == []
+    acc["constraints_lost_in_transport"] = 0
+    assert tracker_books_difference(acc) == 7
+    assert any("the tracker node processed 3377 frames, answered 3370" in f for f in judge(s, args))

@@ -49,9 +49,9 @@ class OverloadTest(unittest.TestCase):
         self.assertGreater(acc["tracker_dropped"], 0)
         self.assertGreater(acc["dense_dropped_by_reason"].get("busy", 0), 0)
         # the tracker's own books: what reached its mailbox was processed or dropped, and what it
-        # processed was answered (or counted as a bad image); one constraint may be lost on its way
-        # to this busy driver (see soak.judge)
-        self.assertLessEqual(abs(acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]), 2)
+        # processed was answered, counted as a bad image, or lost on its way to this busy driver
+        # (a gap in the constraints' header.seq, see soak.judge)
+        self.assertLessEqual(abs(soak.tracker_books_difference(acc)), 2)
         if args.faults:
             self.assertGreater(sum(summary["faults"].values()), 0)
             self.assertEqual(summary["watchdog_lost_in_pauses"], summary["faults"]["pause"])

@@ -210,6 +210,9 @@ class Record:
     polygons: Dict[int, np.ndarray] = field(default_factory=dict)  # stamp -> valid AC, full-res pixels
     answer_order: List[int] = field(default_factory=list)  # stamps in the order answered
     lost_times: List[float] = field(default_factory=list)  # the watchdog's "lost" messages
+    #: header.seq of every constraint received, in arrival order: rospy numbers a publisher's
+    #: messages, so a gap is a constraint lost on its way here (its publisher queue overflowed)
+    constraint_seqs: List[int] = field(default_factory=list)
     pauses: List[tuple] = field(default_factory=list)  # (start, end) of injected input pauses
     rect_stamps: set = field(default_factory=set)  # stamps that left the dense cloud rectified
     diag: Dict[str, dict] = field(default_factory=dict)  # status name -> {key: value}, latest
@@ -244,6 +247,7 @@ class Soak:
             now = time.perf_counter()
             s = m.header.stamp.to_nsec()
             with self.lock:
+                self.rec.constraint_seqs.append(int(m.header.seq))
                 if m.phase == "lost":
                     self.rec.lost_times.append(now)
                     return
@@ -375,6 +379,7 @@ class Soak:
             self.rec.rect_stamps.clear()
             self.rec.errors.clear()
             self.rec.lost_times.clear()
+            self.rec.constraint_seqs.clear()
         self.t0 = time.perf_counter()
         self.sample()
         threading.Thread(target=self.monitor_loop, name="soak-monitor", daemon=True).start()
@@ -502,6 +507,7 @@ class Soak:
             errors = list(rec.errors)
             samples = list(rec.samples)
             lost_times, pauses = list(rec.lost_times), list(rec.pauses)
+            seqs = list(rec.constraint_seqs)
             diag_names = sorted(rec.diag)
         n = len(stamps)
         wall = (t_pub[-1] - t_pub[0]) if n > 1 else float("nan")
@@ -609,7 +615,9 @@ class Soak:
                "dense_never_paired": (count(dc1, "left images never paired")
                                       - count(dc0, "left images never paired")),
                "tracker_bad": (count(tr1, "bad_image") + count(tr1, "size_change")
-                               - count(tr0, "bad_image") - count(tr0, "size_change"))}
+                               - count(tr0, "bad_image") - count(tr0, "size_change")),
+               # (a restarted node numbers from 0 again: no gap there)
+               "constraints_lost_in_transport": sum(max(0, b - a - 1) for a, b in zip(seqs, seqs[1:]))}
         a = acc
         lost_in = {  # frames lost at each stage, and how many of them that stage counted
             # a pair is lost when either image is: the dense cloud's subscriber queues (queue_size)
@@ -631,7 +639,7 @@ class Soak:
             "dense cloud (synchronized, no rectified image)": a["dense_dropped"],
             "tracker subscriber (rectified, never reached the tracker's mailbox)": a["tracker_lost_in_transport"],
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
-            "tracker (processed, no constraint)": a["tracker_bad"],
+            "tracker (processed, no constraint)": a["tracker_bad"] + a["constraints_lost_in_transport"],
         }
         acc["lost_by_stage"] = lost_in
         # the dense cloud's own books: every synchronized pair was processed or dropped with a reason
@@ -692,6 +700,13 @@ class Soak:
 
 
 # ---------------------------------------------------------------------------------------- verdict
+def tracker_books_difference(acc: dict) -> int:
+    """Frames the tracker node processed without a constraint reaching the driver, less those
+    counted: bad images and constraints lost in transport (0 when the books close)."""
+    return (acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]
+            - acc.get("constraints_lost_in_transport", 0))
+
+
 def judge(s: dict, args) -> List[str]:
     """The soak's criteria; each failure is one line.  Bounds are arguments (the CI version relaxes
     them): memory growth, latency p99 and the last window against the first, no unexpected error,
@@ -732,11 +747,11 @@ def judge(s: dict, args) -> List[str]:
     if abs(acc["dense_books_difference"]) > 2:
         fails.append(f"the dense cloud's books do not close: synchronized - processed - dropped = "
                      f"{acc['dense_books_difference']}")
-    # a frame processed without a constraint is a bad image (counted) or unaccounted; a published
-    # constraint this driver never received (a rospy publisher queue overflowing while the driver,
-    # busy publishing at 80-100 Hz, reads late) shows here as one too
-    if abs(acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]) > \
-            max(args.max_unaccounted, args.max_unaccounted_pct / 100.0 * acc["published"]):
+    # a frame processed without a constraint is a bad image or a constraint lost on its way here (a
+    # rospy publisher queue overflowing while the driver, busy publishing at 80-125 Hz, reads late;
+    # a header.seq gap), both counted, or unaccounted
+    if abs(tracker_books_difference(acc)) > max(args.max_unaccounted,
+                                                args.max_unaccounted_pct / 100.0 * acc["published"]):
         fails.append(f"the tracker node processed {acc['tracker_received']} frames, answered {acc['answered']}"
                      f" and counted {acc['tracker_bad']} bad")
     if s["answers_out_of_order"]:
@@ -773,7 +788,8 @@ def print_summary(s: dict, fails: List[str]) -> None:
     print(f"frames: published {acc['published']}, answered {acc['answered']}; dense cloud: received "
           f"{acc['dense_received_left']} left, {acc['dense_received_right']} right, synchronized {acc['dense_synchronized']}, rectified out "
           f"{acc['rectified_out']}, dropped {acc['dense_dropped']} {acc['dense_dropped_by_reason']}; tracker: "
-          f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']}, bad {acc['tracker_bad']}")
+          f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']}, bad {acc['tracker_bad']}, "
+          f"constraints lost on the way here (header.seq gaps) {acc.get('constraints_lost_in_transport', 0)}")
     for stage, k in acc["lost_by_stage"].items():
         if k:
             print(f"  lost in {stage}: {k}")
