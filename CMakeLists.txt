@@ -47,10 +47,18 @@ target_link_libraries(softtrack_polygon_select ${OpenCV_LIBRARIES})
 add_library(softtrack_input_checks src/nodelets/input_checks.cpp)
 target_link_libraries(softtrack_input_checks ${catkin_LIBRARIES})
 
+# Stereo matching in a child process with a scheduling group of its own (matching_process.h says
+# why): the client and server library, and the child's executable.
+add_library(softtrack_matching_process src/nodelets/matching_process.cpp)
+target_link_libraries(softtrack_matching_process softtrack_stereo_core ${OpenCV_LIBRARIES} ${CMAKE_DL_LIBS})
+add_executable(softtrack_stereo_matcher src/nodelets/stereo_matcher_main.cpp)
+target_link_libraries(softtrack_stereo_matcher softtrack_matching_process ${OpenCV_LIBRARIES})
+
 add_library(softtrack_nodelets src/nodelets/dense_cloud_nodelet.cpp src/nodelets/constraint_cloud_nodelet.cpp)
+add_dependencies(softtrack_nodelets softtrack_stereo_matcher)
 add_dependencies(softtrack_nodelets ${PROJECT_NAME}_gencfg ${PROJECT_NAME}_generate_messages_cpp
                  ${catkin_EXPORTED_TARGETS})
-target_link_libraries(softtrack_nodelets softtrack_stereo_core softtrack_polygon_select softtrack_input_checks ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+target_link_libraries(softtrack_nodelets softtrack_stereo_core softtrack_matching_process softtrack_polygon_select softtrack_input_checks ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
 
 # Disparity/depth of one rectified pair through the same core (accuracy evaluation, docs/dense_cloud.md).
 add_executable(softtrack_stereo_eval src/nodelets/stereo_eval_main.cpp)
@@ -60,7 +68,8 @@ target_link_libraries(softtrack_stereo_eval softtrack_stereo_core ${OpenCV_LIBRA
 add_executable(softtrack_bench_constraint_cloud tools/bench_constraint_cloud.cpp)
 target_link_libraries(softtrack_bench_constraint_cloud softtrack_polygon_select ${catkin_LIBRARIES})
 
-install(TARGETS softtrack_stereo_core softtrack_polygon_select softtrack_input_checks softtrack_nodelets softtrack_stereo_eval
+install(TARGETS softtrack_stereo_core softtrack_matching_process softtrack_stereo_matcher softtrack_polygon_select
+                softtrack_input_checks softtrack_nodelets softtrack_stereo_eval
   ARCHIVE DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   LIBRARY DESTINATION ${CATKIN_PACKAGE_LIB_DESTINATION}
   RUNTIME DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
@@ -94,6 +103,11 @@ if(CATKIN_ENABLE_TESTING)
   add_rostest(test/rostest/dense_cloud_plane.test DEPENDENCIES softtrack_nodelets)
   add_rostest(test/rostest/dense_cloud_exact.test DEPENDENCIES softtrack_nodelets)
   add_rostest(test/rostest/dense_cloud_sim.test DEPENDENCIES softtrack_nodelets)
+  catkin_add_gtest(test_matching_process test/cpp/test_matching_process.cpp)
+  target_link_libraries(test_matching_process softtrack_matching_process ${catkin_LIBRARIES} ${OpenCV_LIBRARIES})
+  add_dependencies(test_matching_process softtrack_stereo_matcher)
+  target_compile_definitions(test_matching_process PRIVATE
+                             SOFTTRACK_MATCHER="$<TARGET_FILE:softtrack_stereo_matcher>")
   catkin_add_gtest(test_polygon_select test/cpp/test_polygon_select.cpp)
   target_link_libraries(test_polygon_select softtrack_polygon_select ${catkin_LIBRARIES})
   catkin_add_gtest(test_input_checks test/cpp/test_input_checks.cpp)

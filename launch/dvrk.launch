@@ -39,6 +39,9 @@
        and OpenCV's own pool in the matcher's process (0 = 1 thread when matching_threads > 1) -->
   <arg name="matching_threads" default="2"/>
   <arg name="opencv_threads" default="0"/>
+  <!-- stereo matching in a child process of the manager, in a scheduling group of its own at the
+       lowest weight (true), or in the manager's process (false): see README, "Latency" -->
+  <arg name="matching_process" default="true"/>
   <!-- the shortest interval between two frames of one camera that ApproximateTime may assume (s):
        0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less -->
   <arg name="sync_lower_bound" default="0.02"/>
@@ -67,6 +70,7 @@
       <param name="downsampling_factor" value="$(arg downsampling_factor)"/>
       <param name="opencv_threads" value="$(arg opencv_threads)"/>
       <param name="matching_threads" value="$(arg matching_threads)"/>
+      <param name="matching_process" value="$(arg matching_process)"/>
       <param name="inter_message_lower_bound" value="$(arg sync_lower_bound)"/>
       <param name="max_stamp_difference" value="$(arg max_stamp_difference)"/>
     </node>

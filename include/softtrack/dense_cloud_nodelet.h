@@ -29,6 +29,7 @@
 
 #include "softtrack/DenseCloudConfig.h"
 #include "softtrack/disparity_to_cloud.h"
+#include "softtrack/matching_process.h"
 
 namespace softtrack
 {
@@ -86,6 +87,8 @@ private:
   int matching_nice_ = 10;
   bool matching_idle_ = true;
   int matching_threads_ = 2;  ///< stripes matched in parallel by the matching thread's own threads
+  bool use_matching_process_ = true;  ///< SGBM in softtrack_stereo_matcher, a child process
+  std::string matcher_executable_;
 
   // ROS interfaces.
   std::shared_ptr<image_transport::ImageTransport> image_transport_;
@@ -143,7 +146,11 @@ private:
   MatcherSettings matcher_settings_;
   int downsampling_factor_ = 2;
   bool matcher_dirty_ = true;
-  std::unique_ptr<DisparityMatcher> matcher_;
+  std::unique_ptr<DisparityMatcher> matcher_;  ///< in-process matching (no matching process)
+  std::unique_ptr<MatchingProcess> matching_process_;  ///< the child, driven by the matching thread
+  void updateMatcherStats();  ///< the child's pid and starts, for diagnostics (matching thread)
+  std::atomic<int> matcher_pid_{ 0 };
+  std::atomic<uint64_t> matcher_starts_{ 0 };
   sensor_msgs::CameraInfo maps_left_info_, maps_right_info_;
   int maps_factor_ = 0;
   RectifyMaps left_maps_, right_maps_;

@@ -113,6 +113,11 @@ void DenseCloudNodelet::onInit()
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
   private_nh.param("matching_nice", matching_nice_, 10);
   private_nh.param("matching_idle", matching_idle_, true);
+  // ~matching_process (default on): SGBM runs in a child process (softtrack_stereo_matcher) with a
+  // session, and so a scheduling group, of its own at the lowest weight; matching_process.h says
+  // why the matching thread's own priority is not enough under roslaunch.
+  private_nh.param("matching_process", use_matching_process_, true);
+  private_nh.param("matcher_executable", matcher_executable_, defaultMatcherExecutable());
   // The matcher splits the image into ~matching_threads stripes, matched by threads that the
   // (lowered-priority) matching thread creates, so all of matching yields to the tracker. OpenCV's
   // own pool threads would not: they keep the priority of whoever started the pool, and on a
@@ -630,6 +635,27 @@ void DenseCloudNodelet::matchingLoop()
   idle_param.sched_priority = 0;
   if (matching_idle_ && sched_setscheduler(0, SCHED_IDLE, &idle_param) != 0)
     NODELET_WARN("dense cloud: could not put the matching thread in SCHED_IDLE");
+  if (use_matching_process_)
+  {
+    // Started here, by this thread: the child dies with the thread that started it (PDEATHSIG).
+    // One that cannot start at all (not built, not executable) leaves matching in this process.
+    matching_process_.reset(new MatchingProcess(matcher_executable_));
+    cv::Mat probe(32, 64, CV_8UC1, cv::Scalar(0)), disparity;
+    MatcherSettings probe_settings;
+    probe_settings.num_disparities = 16;
+    const std::string error = matching_process_->compute(probe_settings, probe, probe, disparity);
+    if (!error.empty())
+    {
+      NODELET_WARN("dense cloud: stereo matching stays in the manager's process: %s", error.c_str());
+      matching_process_.reset();
+    }
+    else
+    {
+      NODELET_INFO("dense cloud: stereo matching in process %d (%s)", static_cast<int>(matching_process_->pid()),
+                   matcher_executable_.c_str());
+    }
+    updateMatcherStats();
+  }
   while (true)
   {
     std::unique_ptr<MatchJob> job;
@@ -660,9 +686,11 @@ void DenseCloudNodelet::matchAndPublish(MatchJob& job)
   const bool want_points = job.want_points, want_disparity = job.want_disparity;
   const cv::Size size = left_rect.size();
   double match_ms = 0.0;
+  MatcherSettings settings;  // as the matcher uses them (normalized)
   {
     std::lock_guard<std::mutex> lock(config_mutex_);
-    if (matcher_dirty_ || !matcher_)
+    settings = normalizeMatcherSettings(matcher_settings_);
+    if (!matching_process_ && (matcher_dirty_ || !matcher_))
     {
       matcher_.reset(new DisparityMatcher(matcher_settings_));
       matcher_dirty_ = false;
@@ -675,9 +703,23 @@ void DenseCloudNodelet::matchAndPublish(MatchJob& job)
     {
       cv::Mat disparity16;
       const auto match_start = std::chrono::steady_clock::now();
-      matcher_->compute(toGray(left_rect, left_order), right_rect, disparity16);
+      if (matching_process_)
+      {
+        const std::string error = matching_process_->compute(settings, toGray(left_rect, left_order), right_rect,
+                                                             disparity16);
+        updateMatcherStats();
+        if (!error.empty())
+        {
+          drop("matching failed", error);
+          return;
+        }
+      }
+      else
+      {
+        matcher_->compute(toGray(left_rect, left_order), right_rect, disparity16);
+      }
       match_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - match_start).count();
-      const int16_t invalid_below = matcher_->invalidThreshold();
+      const int16_t invalid_below = static_cast<int16_t>(settings.min_disparity * 16);
 
       if (want_points)
       {
@@ -717,13 +759,12 @@ void DenseCloudNodelet::matchAndPublish(MatchJob& job)
         image.data.resize(static_cast<std::size_t>(image.step) * size.height);
         cv::Mat disparity_view(size, CV_32FC1, image.data.data(), image.step);
         disparity16.convertTo(disparity_view, CV_32F, 1.0 / 16.0);
-        const float invalid = static_cast<float>(matcher_->settings().min_disparity - 1);
+        const float invalid = static_cast<float>(settings.min_disparity - 1);
         disparity_view.setTo(invalid, disparity16 < invalid_below);
         disparity->f = static_cast<float>(geometry.fx);
         disparity->T = static_cast<float>(geometry.baseline);
-        disparity->min_disparity = static_cast<float>(matcher_->settings().min_disparity);
-        disparity->max_disparity = static_cast<float>(matcher_->settings().min_disparity +
-                                                      matcher_->settings().num_disparities - 1);
+        disparity->min_disparity = static_cast<float>(settings.min_disparity);
+        disparity->max_disparity = static_cast<float>(settings.min_disparity + settings.num_disparities - 1);
         disparity->delta_d = 1.0f / 16.0f;
         disparity->valid_window.width = size.width;
         disparity->valid_window.height = size.height;
@@ -798,6 +839,16 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   status.add("synchronizer resets (stamps went back)", synchronizer_resets_);
   status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
   status.add("subscribed", subscribed_ ? "yes" : "no");
+  const int matcher_pid = matcher_pid_;
+  status.add("matching process", matcher_pid > 0 ? std::to_string(matcher_pid) :
+                                 (use_matching_process_ ? "none (matching in the manager)" : "off"));
+  status.add("matching process starts", static_cast<uint64_t>(matcher_starts_));
+}
+
+void DenseCloudNodelet::updateMatcherStats()
+{
+  matcher_pid_ = matching_process_ ? static_cast<int>(matching_process_->pid()) : 0;
+  matcher_starts_ = matching_process_ ? matching_process_->starts() : 0;
 }
 
 }  // namespace softtrack

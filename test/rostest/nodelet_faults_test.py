@@ -10,6 +10,7 @@ still gives a cloud), a valid pair gives a cloud again, and the manager is the s
 pipeline goes on from the new stamps.
 """
 import os
+import signal
 import sys
 import threading
 import time
@@ -484,6 +485,33 @@ class NodeletFaultsTest(unittest.TestCase):
         sub.unregister()
         self.assertTrue(any(s in clouds for s in back), "ExactTime gave no cloud after the stamps went back")
         self.assert_manager_alive("exact sync after stamps going back")
+
+    def test_6_matching_process_killed(self):
+        """Stereo matching runs in softtrack_stereo_matcher, a child of the manager that leads a
+        session (an autogroup) of its own at the lowest priority; killed, it costs a pair and is
+        started again, and the manager goes on."""
+        self.assertIsNotNone(self.good_cloud(30.0), "no cloud for the valid plane")
+        pid = int(self.wait_counter("dense cloud", "matching process", 0))
+        self.assertGreater(pid, 0, "no matching process: %s" % self.diagnostics["dense cloud"])
+        with open("/proc/%d/stat" % pid) as f:
+            stat = f.read()
+        self.assertIn("(softtrack_stere", stat)  # the kernel keeps 15 characters of the name
+        self.assertEqual(int(stat.rsplit(")", 1)[1].split()[1]), self.manager_pid, "not the manager's child")
+        self.assertEqual(os.getsid(pid), pid, "the matcher does not lead a session of its own")
+        self.assertEqual(thread_policy(pid, pid), 5, "the matcher is not SCHED_IDLE")
+        if os.path.exists("/proc/%d/autogroup" % pid):
+            with open("/proc/%d/autogroup" % pid) as f:
+                self.assertIn("nice 19", f.read())
+        starts = self.counter("dense cloud", "matching process starts")
+        failed = self.counter("dense cloud", "dropped: matching failed")
+        os.kill(pid, signal.SIGKILL)
+        self.assertIsNotNone(self.good_cloud(), "no cloud after the matching process was killed")
+        self.assertGreater(self.wait_counter("dense cloud", "dropped: matching failed", failed), failed,
+                           "the pair the dead matcher could not match was not counted")
+        self.assertGreater(self.wait_counter("dense cloud", "matching process starts", starts), starts)
+        new_pid = int(self.wait_counter("dense cloud", "matching process", 0))
+        self.assertNotIn(new_pid, (0, pid))
+        self.assert_manager_alive("matching process killed")
 
 
 if __name__ == "__main__":
