@@ -40,8 +40,9 @@
   <arg name="matching_threads" default="2"/>
   <arg name="opencv_threads" default="0"/>
   <!-- stereo matching in a child process of the manager, in a scheduling group of its own at the
-       lowest weight (true), or in the manager's process (false): see README, "Latency" -->
-  <arg name="matching_process" default="true"/>
+       lowest weight (true: lower tracker latency, fewer clouds), or in the manager's process
+       (false): see README, "Latency" -->
+  <arg name="matching_process" default="false"/>
   <!-- the shortest interval between two frames of one camera that ApproximateTime may assume (s):
        0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less -->
   <arg name="sync_lower_bound" default="0.02"/>

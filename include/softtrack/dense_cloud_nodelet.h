@@ -87,7 +87,7 @@ private:
   int matching_nice_ = 10;
   bool matching_idle_ = true;
   int matching_threads_ = 2;  ///< stripes matched in parallel by the matching thread's own threads
-  bool use_matching_process_ = true;  ///< SGBM in softtrack_stereo_matcher, a child process
+  bool use_matching_process_ = false;  ///< SGBM in softtrack_stereo_matcher, a child process
   std::string matcher_executable_;
 
   // ROS interfaces.

@@ -113,10 +113,11 @@ void DenseCloudNodelet::onInit()
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
   private_nh.param("matching_nice", matching_nice_, 10);
   private_nh.param("matching_idle", matching_idle_, true);
-  // ~matching_process (default on): SGBM runs in a child process (softtrack_stereo_matcher) with a
+  // ~matching_process (default off): SGBM runs in a child process (softtrack_stereo_matcher) with a
   // session, and so a scheduling group, of its own at the lowest weight; matching_process.h says
-  // why the matching thread's own priority is not enough under roslaunch.
-  private_nh.param("matching_process", use_matching_process_, true);
+  // why the matching thread's own priority is not enough under roslaunch. Off by default for now:
+  // at that weight the matcher starves under overload (docs/performance.md, eighth round).
+  private_nh.param("matching_process", use_matching_process_, false);
   private_nh.param("matcher_executable", matcher_executable_, defaultMatcherExecutable());
   // The matcher splits the image into ~matching_threads stripes, matched by threads that the
   // (lowered-priority) matching thread creates, so all of matching yields to the tracker. OpenCV's
