@@ -92,6 +92,12 @@ struct MatcherSettings
 /// `settings` made valid for OpenCV (odd sizes, multiples of 16, P2 > P1, ranges clamped).
 MatcherSettings normalizeMatcherSettings(const MatcherSettings& settings);
 
+/// Smallest fixed-point value (disparity * 16) of a valid disparity matched with `settings`.
+inline int16_t invalidThreshold(const MatcherSettings& settings)
+{
+  return static_cast<int16_t>(settings.min_disparity * 16);
+}
+
 /// A stereo matcher for 8-bit single-channel rectified images. Not thread-safe (OpenCV keeps
 /// scratch buffers in the matcher): one instance per thread.
 class DisparityMatcher
@@ -104,7 +110,7 @@ public:
   void compute(const cv::Mat& left_gray, const cv::Mat& right_gray, cv::Mat& disparity16);
 
   /// Smallest fixed-point value of a valid disparity.
-  int16_t invalidThreshold() const { return static_cast<int16_t>(settings_.min_disparity * 16); }
+  int16_t invalidThreshold() const { return softtrack::invalidThreshold(settings_); }
 
   const MatcherSettings& settings() const { return settings_; }
 

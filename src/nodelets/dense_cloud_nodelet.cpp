@@ -720,7 +720,7 @@ void DenseCloudNodelet::matchAndPublish(MatchJob& job)
         matcher_->compute(toGray(left_rect, left_order), right_rect, disparity16);
       }
       match_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - match_start).count();
-      const int16_t invalid_below = static_cast<int16_t>(settings.min_disparity * 16);
+      const int16_t invalid_below = invalidThreshold(settings);
 
       if (want_points)
       {

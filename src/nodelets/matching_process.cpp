@@ -266,6 +266,7 @@ std::string MatchingProcess::compute(const MatcherSettings& settings, const cv::
     return error + " (restarted on the next pair)";
   }
   ResponseHeader response{};
+  errno = 0;  // a closed socket (the child died) leaves errno alone: not to be taken for a timeout
   if (readAll(fd_, &response, sizeof response) != 1 || response.magic != kResponseMagic)
   {
     const bool timed_out = errno == EAGAIN || errno == EWOULDBLOCK;

@@ -58,6 +58,19 @@ bool alive(pid_t pid)
 {
   return pid > 0 && kill(pid, 0) == 0;
 }
+
+/// A child started by matching one textured pair.
+class StartedChild : public testing::Test
+{
+protected:
+  void SetUp() override
+  {
+    texturedPair(left, right);
+    ASSERT_EQ(process.compute(twoStripes(), left, right, disparity), "");
+  }
+  cv::Mat left, right, disparity;
+  MatchingProcess process{ SOFTTRACK_MATCHER };
+};
 }  // namespace
 
 TEST(MatchingProcess, SameDisparityAsInProcessForEachSettings)
@@ -81,12 +94,8 @@ TEST(MatchingProcess, SameDisparityAsInProcessForEachSettings)
   EXPECT_EQ(process.starts(), 1u);
 }
 
-TEST(MatchingProcess, ChildHasItsOwnSessionAndIdlePriority)
+TEST_F(StartedChild, HasItsOwnSessionAndIdlePriority)
 {
-  cv::Mat left, right, disparity;
-  texturedPair(left, right);
-  MatchingProcess process(SOFTTRACK_MATCHER);
-  ASSERT_EQ(process.compute(twoStripes(), left, right, disparity), "");
   const pid_t pid = process.pid();
   ASSERT_GT(pid, 0);
   EXPECT_EQ(getsid(pid), pid) << "the matcher must lead a session (an autogroup) of its own";
@@ -101,12 +110,8 @@ TEST(MatchingProcess, ChildHasItsOwnSessionAndIdlePriority)
   }
 }
 
-TEST(MatchingProcess, KilledChildCostsOnePairAndIsRestarted)
+TEST_F(StartedChild, KilledCostsOnePairAndIsRestarted)
 {
-  cv::Mat left, right, disparity;
-  texturedPair(left, right);
-  MatchingProcess process(SOFTTRACK_MATCHER);
-  ASSERT_EQ(process.compute(twoStripes(), left, right, disparity), "");
   const pid_t first = process.pid();
   ASSERT_EQ(kill(first, SIGKILL), 0);
   std::this_thread::sleep_for(std::chrono::milliseconds(100));
