@@ -41,7 +41,11 @@ int main(int argc, char** argv)
   // dies with the nodelet's matching thread, even if it is killed; and if it is gone already
   prctl(PR_SET_PDEATHSIG, SIGKILL);
   if (getppid() != static_cast<pid_t>(parent))
+  {
+    std::fprintf(stderr, "softtrack_stereo_matcher: process %ld, which is to start it, is not its parent "
+                         "(gone already, or started by hand)\n", parent);
     return 1;
+  }
   const std::string failed = softtrack::becomeBackgroundProcess();
   if (!failed.empty())
     std::fprintf(stderr, "softtrack_stereo_matcher: could not lower its priority:%s\n", failed.c_str());

@@ -1,7 +1,10 @@
 // Stereo matching in a child process (softtrack_stereo_matcher): same disparity as in-process
 // matching, the child in a session and scheduling class of its own, and a child that dies, hangs
 // or is missing costs a pair, never the caller.
+#include <algorithm>
 #include <chrono>
+#include <sys/wait.h>
+#include <utility>
 #include <climits>
 #include <cstdlib>
 #include <cstdio>
@@ -189,6 +192,29 @@ TEST(ServeMatching, GarbageAndClosedStreamsEndTheLoopWithoutCrashing)
   close(fds[0]);
   EXPECT_EQ(softtrack::serveMatching(fds[1]), 0) << "a closed stream is the normal end";
   close(fds[1]);
+}
+
+/// Exit code and output (stdout and stderr) of a shell command.
+std::pair<int, std::string> run(const std::string& command)
+{
+  std::string output;
+  FILE* pipe = popen((command + " 2>&1").c_str(), "r");
+  char buffer[512];
+  while (pipe && fgets(buffer, sizeof buffer, pipe))
+    output += buffer;
+  const int status = pipe ? pclose(pipe) : -1;
+  return { WIFEXITED(status) ? WEXITSTATUS(status) : -1, output };
+}
+
+TEST(StereoMatcherExecutable, StartedByHandSaysSoInOneLine)
+{
+  for (const std::string args : { "", " --fd 3", " --fd 3 --parent 1" })
+  {
+    const auto result = run(std::string(SOFTTRACK_MATCHER) + args);
+    EXPECT_NE(result.first, 0) << args;
+    EXPECT_EQ(std::count(result.second.begin(), result.second.end(), '\n'), 1) << args << ": " << result.second;
+    EXPECT_EQ(result.second.rfind("softtrack_stereo_matcher: ", 0), 0u) << result.second;
+  }
 }
 
 TEST(MatchingProcess, DefaultExecutableIsBesideTheLibrary)
