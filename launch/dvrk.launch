@@ -39,10 +39,13 @@
        and OpenCV's own pool in the matcher's process (0 = 1 thread when matching_threads > 1) -->
   <arg name="matching_threads" default="2"/>
   <arg name="opencv_threads" default="0"/>
-  <!-- stereo matching in a child process of the manager, in a scheduling group of its own at the
-       lowest weight (true: lower tracker latency, fewer clouds), or in the manager's process
-       (false): see README, "Latency" -->
-  <arg name="matching_process" default="false"/>
+  <!-- stereo matching in a child process of the manager, in a scheduling group of its own
+       (true: the tracker's latency does not pay for matching), or in the manager's process (false:
+       more clouds when the cores are contended): see README, "Latency and overload" -->
+  <arg name="matching_process" default="true"/>
+  <!-- how far matching yields to the tracker (0-19): the nice of the child's scheduling group, or
+       of the matching thread in the manager -->
+  <arg name="matching_nice" default="10"/>
   <!-- the shortest interval between two frames of one camera that ApproximateTime may assume (s):
        0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less -->
   <arg name="sync_lower_bound" default="0.02"/>
@@ -72,6 +75,7 @@
       <param name="opencv_threads" value="$(arg opencv_threads)"/>
       <param name="matching_threads" value="$(arg matching_threads)"/>
       <param name="matching_process" value="$(arg matching_process)"/>
+      <param name="matching_nice" value="$(arg matching_nice)"/>
       <param name="inter_message_lower_bound" value="$(arg sync_lower_bound)"/>
       <param name="max_stamp_difference" value="$(arg max_stamp_difference)"/>
     </node>
@@ -89,8 +93,10 @@
          arena are not reused by another's, and the node's RSS crept up 7-9 % in the hour-long soak -->
     <env name="MALLOC_ARENA_MAX" value="2"/>
     <param name="mode" value="$(arg mode)"/>
-    <!-- the tracker's input is already reduced by the dense cloud: process it as it comes -->
-    <param name="scale" value="1.0"/>
+    <!-- the tracker works at half the camera's resolution (its parameters are the thesis's, for
+         640x360): its input is already reduced by the dense cloud's downsampling_factor, so it
+         processes a half-resolution image as it comes and halves a full-resolution one (factor 1) -->
+    <param name="scale" value="$(eval 1.0 if float(arg('downsampling_factor')) >= 2 else 0.5 * float(arg('downsampling_factor')))"/>
     <param name="initial_polygon" value="$(arg initial_polygon)"/>
     <param name="initial_polygon_scale" value="$(eval 1.0 / float(arg('downsampling_factor')))"/>
     <param name="state_dir" value="$(arg state_dir)"/>

@@ -6,7 +6,9 @@
 // A thread's nice value or SCHED_IDLE only counts inside its group: SGBM in the nodelet manager,
 // however low its threads' priority, took the manager's full share of a contended core from the
 // tracker node. A child process can start a session (and so a group) of its own and lower that
-// group's weight, which any user may do. See docs/performance.md, eighth round.
+// group's weight, which any user may do. See docs/performance.md, eighth and ninth rounds: nice 10
+// (weight 110 against each node's 1024) gave the same tracker latency as 19 (weight 15) at 25 Hz
+// and a quarter more clouds under overload.
 //
 // The child is `softtrack_stereo_matcher` (stereo_matcher_main.cpp): it runs the same
 // DisparityMatcher as in-process matching, fed over a socket pair (the two 8-bit images in, the
@@ -25,10 +27,10 @@ namespace softtrack
 {
 
 /// Lowers the priority of the calling process for background work: its own session (so its own
-/// autogroup, when the kernel has them), that group's nice set to 19, and SCHED_IDLE for the
-/// calling thread (threads it creates inherit it). Each step is best effort; the return value says
-/// which steps failed ("" if none).
-std::string becomeBackgroundProcess();
+/// autogroup, when the kernel has them), that group's and the process's nice set to `nice`
+/// (0-19, clamped), and SCHED_IDLE for the calling thread (threads it creates inherit it). Each
+/// step is best effort; the return value says which steps failed ("" if none).
+std::string becomeBackgroundProcess(int nice);
 
 /// Serves match requests on `fd` until the peer closes it (returns 0) or the stream breaks (1).
 /// A request the server cannot use (bad sizes, wrong protocol) is answered with an error, never a
@@ -40,7 +42,12 @@ int serveMatching(int fd);
 class MatchingProcess
 {
 public:
-  explicit MatchingProcess(std::string executable, double timeout_seconds = 10.0);
+  static constexpr int kDefaultGroupNice = 10;
+
+  /// `group_nice` (0-19) is the nice of the child's scheduling group: its weight against each other
+  /// group (roslaunch's nodes) when the cores are contended, 1024 / 1.25^nice (nice 10: 110).
+  explicit MatchingProcess(std::string executable, int group_nice = kDefaultGroupNice,
+                           double timeout_seconds = 10.0);
   ~MatchingProcess();
   MatchingProcess(const MatchingProcess&) = delete;
   MatchingProcess& operator=(const MatchingProcess&) = delete;
@@ -61,6 +68,7 @@ private:
   void stop();
 
   std::string executable_;
+  int group_nice_;
   double timeout_seconds_;
   pid_t pid_ = 0;
   int fd_ = -1;

@@ -111,13 +111,22 @@ void DenseCloudNodelet::onInit()
   private_nh.param("queue_size", queue_size_, 5);
   private_nh.param("sync_queue_size", sync_queue_size_, 10);
   private_nh.param("sync_check_period", sync_check_period_, 5.0);
-  private_nh.param("matching_nice", matching_nice_, 10);
+  // how far matching yields to the tracker: the nice of the matching thread in this process, or,
+  // with ~matching_process, of the child's scheduling group (matching_process.h)
+  private_nh.param("matching_nice", matching_nice_, MatchingProcess::kDefaultGroupNice);
+  if (matching_nice_ < 0 || matching_nice_ > 19)
+  {
+    const int clamped = std::max(0, std::min(19, matching_nice_));
+    NODELET_ERROR("dense cloud: ~matching_nice must be 0-19 (a process may only lower its own priority), "
+                  "not %d: using %d", matching_nice_, clamped);
+    matching_nice_ = clamped;
+  }
   private_nh.param("matching_idle", matching_idle_, true);
-  // ~matching_process (default off): SGBM runs in a child process (softtrack_stereo_matcher) with a
-  // session, and so a scheduling group, of its own at the lowest weight; matching_process.h says
-  // why the matching thread's own priority is not enough under roslaunch. Off by default for now:
-  // at that weight the matcher starves under overload (docs/performance.md, eighth round).
-  private_nh.param("matching_process", use_matching_process_, false);
+  // ~matching_process (default on): SGBM runs in a child process (softtrack_stereo_matcher) with a
+  // session, and so a scheduling group, of its own at ~matching_nice; matching_process.h says why
+  // the matching thread's own priority is not enough under roslaunch (docs/performance.md, eighth
+  // and ninth rounds). Off: matching in this process, as stereo_image_proc does.
+  private_nh.param("matching_process", use_matching_process_, true);
   private_nh.param("matcher_executable", matcher_executable_, defaultMatcherExecutable());
   // The matcher splits the image into ~matching_threads stripes, matched by threads that the
   // (lowered-priority) matching thread creates, so all of matching yields to the tracker. OpenCV's
@@ -640,7 +649,7 @@ void DenseCloudNodelet::matchingLoop()
   {
     // Started here, by this thread: the child dies with the thread that started it (PDEATHSIG).
     // One that cannot start at all (not built, not executable) leaves matching in this process.
-    matching_process_.reset(new MatchingProcess(matcher_executable_));
+    matching_process_.reset(new MatchingProcess(matcher_executable_, matching_nice_));
     cv::Mat probe(32, 64, CV_8UC1, cv::Scalar(0)), disparity;
     MatcherSettings probe_settings;
     probe_settings.num_disparities = 16;

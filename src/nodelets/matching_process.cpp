@@ -2,6 +2,7 @@
 // include/softtrack/matching_process.h for why).
 #include "softtrack/matching_process.h"
 
+#include <algorithm>
 #include <cerrno>
 #include <cstring>
 #include <fstream>
@@ -105,8 +106,9 @@ std::string errnoText(const char* what)
 }
 }  // namespace
 
-std::string becomeBackgroundProcess()
+std::string becomeBackgroundProcess(int nice)
 {
+  nice = std::max(0, std::min(19, nice));
   std::string failed;
   if (setsid() < 0)
     failed += " setsid (" + std::string(std::strerror(errno)) + ")";
@@ -116,13 +118,13 @@ std::string becomeBackgroundProcess()
     std::ofstream autogroup("/proc/self/autogroup");
     if (autogroup)
     {
-      autogroup << 19;
+      autogroup << nice;
       autogroup.flush();
       if (!autogroup)
         failed += " autogroup nice";
     }
   }
-  if (setpriority(PRIO_PROCESS, 0, 19) != 0)
+  if (setpriority(PRIO_PROCESS, 0, nice) != 0)
     failed += " nice";
   sched_param idle{};
   idle.sched_priority = 0;
@@ -178,8 +180,9 @@ int serveMatching(int fd)
   }
 }
 
-MatchingProcess::MatchingProcess(std::string executable, double timeout_seconds)
-  : executable_(std::move(executable)), timeout_seconds_(timeout_seconds)
+MatchingProcess::MatchingProcess(std::string executable, int group_nice, double timeout_seconds)
+  : executable_(std::move(executable)), group_nice_(std::max(0, std::min(19, group_nice)))
+  , timeout_seconds_(timeout_seconds)
 {
 }
 
@@ -206,9 +209,11 @@ std::string MatchingProcess::start()
   posix_spawn_file_actions_init(&actions);
   posix_spawn_file_actions_adddup2(&actions, child_end, kServerFd);
   const std::string parent = std::to_string(getpid());
+  const std::string nice = std::to_string(group_nice_);
   std::vector<char*> argv = { const_cast<char*>(executable_.c_str()), const_cast<char*>("--fd"),
                               const_cast<char*>("3"), const_cast<char*>("--parent"),
-                              const_cast<char*>(parent.c_str()), nullptr };
+                              const_cast<char*>(parent.c_str()), const_cast<char*>("--nice"),
+                              const_cast<char*>(nice.c_str()), nullptr };
   pid_t pid = 0;
   const int spawn_error = posix_spawn(&pid, executable_.c_str(), &actions, nullptr, argv.data(), environ);
   posix_spawn_file_actions_destroy(&actions);

@@ -1,6 +1,6 @@
 // softtrack_stereo_matcher: the dense cloud nodelet's stereo matching, in a process of its own
 // (see include/softtrack/matching_process.h). Started by the nodelet, never by hand:
-//   softtrack_stereo_matcher --fd 3 --parent PID
+//   softtrack_stereo_matcher --fd 3 --parent PID [--nice N]
 // It serves match requests on the socket until the nodelet closes it, and dies with the process
 // that started it.
 #include <cstdio>
@@ -20,17 +20,20 @@ int main(int argc, char** argv)
 {
   int fd = -1;
   long parent = -1;
+  int nice = softtrack::MatchingProcess::kDefaultGroupNice;
   for (int i = 1; i + 1 < argc; i += 2)
   {
     if (std::strcmp(argv[i], "--fd") == 0)
       fd = std::atoi(argv[i + 1]);
     else if (std::strcmp(argv[i], "--parent") == 0)
       parent = std::atol(argv[i + 1]);
+    else if (std::strcmp(argv[i], "--nice") == 0)
+      nice = std::atoi(argv[i + 1]);
   }
   if (fd < 0 || parent <= 0)
   {
     std::fprintf(stderr, "softtrack_stereo_matcher: started by the dense cloud nodelet only "
-                         "(usage: softtrack_stereo_matcher --fd N --parent PID)\n");
+                         "(usage: softtrack_stereo_matcher --fd N --parent PID [--nice N])\n");
     return 2;
   }
   // the manager's sockets and files are not this process's to hold open (a restarted manager's
@@ -46,7 +49,7 @@ int main(int argc, char** argv)
                          "(gone already, or started by hand)\n", parent);
     return 1;
   }
-  const std::string failed = softtrack::becomeBackgroundProcess();
+  const std::string failed = softtrack::becomeBackgroundProcess(nice);
   if (!failed.empty())
     std::fprintf(stderr, "softtrack_stereo_matcher: could not lower its priority:%s\n", failed.c_str());
   cv::setNumThreads(1);  // the stripes are the parallelism (DisparityMatcher's own threads)

@@ -195,6 +195,14 @@ class TrackerConfig:
     #: enter the buffer only from ACs fewer hops away than the bound, and a scene recovery that
     #: would exceed it is not made (template re-initialization then re-finds the AC from them).
     max_refind_hops: int = 2
+    #: realtime: the most frames of the tracking thread's log one step of the worker's catch-up
+    #: (following a re-found AC from the frame it was found in to the newest) may skip. It follows
+    #: every frame while it is fewer than 8 behind, as at 25 Hz, and strides once further behind: the
+    #: worker shares the cores with the tracking thread, and under 2x overload (the tracking thread
+    #: logging ~70 frames a second) following each frame never reached the newest one; the log's
+    #: oldest frames then dropped out, the catch-up jumped the gap, and 2-6 s later the AC came out
+    #: at 0.02-16x the drawn area (docs/performance.md, ninth round). 1 = every frame.
+    catchup_max_stride: int = 4
 
     def __post_init__(self) -> None:
         self.validate()
@@ -263,6 +271,8 @@ class TrackerConfig:
                              f"{self.reacquire_max_area_change}")
         if not 0.0 < self.fewer_hops_inlier_share <= 1.0:
             raise ValueError(f"fewer_hops_inlier_share must be in (0, 1], not {self.fewer_hops_inlier_share}")
+        if self.catchup_max_stride < 1:
+            raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if self.max_refind_hops < 0:
             raise ValueError(f"max_refind_hops must be 0 (no bound) or more, not {self.max_refind_hops}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:

@@ -44,6 +44,19 @@ INIT, TRACKING, REINIT = "init", "tracking", "reinit"
 
 #: frames kept for the realtime catch-up after a background re-initialization (10 s at 25 Hz)
 _MAX_LOG = 250
+#: the catch-up strides one logged frame further per this many it is behind (catch_up_stride)
+_CATCHUP_FRAMES_PER_STRIDE = 8
+
+
+def catch_up_stride(backlog: int, max_stride: int) -> int:
+    """How many logged frames one catch-up step advances when ``backlog`` frames are newer than
+    the one the re-found AC has been followed to: 1 while fewer than 8 are (every frame), one more
+    per 8 behind, at most ``max_stride`` (``TrackerConfig.catchup_max_stride``) and never past the
+    newest. A worker that gets a quarter of the tracking thread's frame rate in steps still
+    reaches the newest frame."""
+    if backlog < 1:
+        return 0
+    return max(1, min(max_stride, 1 + backlog // _CATCHUP_FRAMES_PER_STRIDE, backlog))
 
 
 class FrameError(ValueError):
@@ -199,6 +212,11 @@ class Tracker:
     @property
     def phase(self) -> str:
         return self._phase
+
+    @property
+    def reinit_running(self) -> bool:
+        """Whether the realtime worker is re-initializing now (always False in thesis mode)."""
+        return self._worker is not None and self._worker.reinit_busy()
 
     # ------------------------------------------------------------------------------ modes
     def _update_thesis(self, p: Processed, t0: float) -> TrackResult:
@@ -616,6 +634,29 @@ class _Worker:
                         self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
                         self._reinit_running = self._reinit_job is not None
 
+    def _catch_up(self, track, frame_at, gray_at, generation, lk):
+        """Follows ``track``'s points from logged frame ``frame_at`` (image ``gray_at``) to the
+        newest logged frame, in strides of catch_up_stride; stops early when a newer job or a cancel
+        supersedes it. Returns (track, or None when it could not be followed; the frame and image
+        it reached; the LK steps taken; why it could not be followed, or "")."""
+        cfg = self.config
+        steps = 0
+        while True:
+            with self._cv:
+                newer = [(i, g) for i, g in self._log if i > frame_at]
+                if not newer or self._reinit_job is not None or generation != self._generation:
+                    return track, frame_at, gray_at, steps, ""
+            if newer[0][0] > frame_at + 1:  # the log is bounded: the frames in between are gone
+                return None, frame_at, gray_at, steps, "fell behind the frame log while catching up"
+            i, g = newer[catch_up_stride(len(newer), cfg.catchup_max_stride) - 1]
+            nxt, st, _ = cv2.calcOpticalFlowPyrLK(gray_at, g, track.points.reshape(-1, 1, 2), None, **lk)
+            steps += 1
+            ok = st.reshape(-1) == 1
+            track.points, track.ref_points = nxt.reshape(-1, 2)[ok], track.ref_points[ok]
+            frame_at, gray_at = i, g
+            if len(track.points) < cfg.min_homography_points:
+                return None, frame_at, gray_at, steps, "lost while catching up"
+
     def _do_reinit(self, job, detector, lk):
         t0 = time.perf_counter()
         frame, p, templates, area, generation = job
@@ -631,22 +672,10 @@ class _Worker:
                            n_started=len(pts), ref_anchor=pts.mean(axis=0),
                            polygon=outcome.polygon.copy(), reliability=outcome.reliability,
                            hops=outcome.hops)
-            # catch up: follow the trackers through the frames logged since `frame`
-            while True:
-                with self._cv:
-                    newer = [(i, g) for i, g in self._log if i > frame_at]
-                    if not newer or self._reinit_job is not None or generation != self._generation:
-                        break
-                i, g = newer[0]
-                nxt, st, _ = cv2.calcOpticalFlowPyrLK(gray_at, g, track.points.reshape(-1, 1, 2), None, **lk)
-                ok = st.reshape(-1) == 1
-                track.points, track.ref_points = nxt.reshape(-1, 2)[ok], track.ref_points[ok]
-                frame_at, gray_at = i, g
-                if len(track.points) < cfg.min_homography_points:
-                    outcome = ReinitOutcome(None, outcome.reliability, "lost while catching up")
-                    track = None
-                    break
-            if track is not None:
+            track, frame_at, gray_at, _, why = self._catch_up(track, frame_at, gray_at, generation, lk)
+            if track is None:
+                outcome = ReinitOutcome(None, outcome.reliability, why)
+            else:
                 h, _ = cv2.findHomography(track.ref_points, track.points, cv2.RANSAC, cfg.ransac_threshold)
                 if h is None:
                     outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up homography failed"), None

@@ -5,6 +5,7 @@
 #include <chrono>
 #include <sys/wait.h>
 #include <utility>
+#include <cerrno>
 #include <climits>
 #include <cstdlib>
 #include <cstdio>
@@ -17,6 +18,7 @@
 #include <opencv2/imgproc.hpp>
 #include <sched.h>
 #include <signal.h>
+#include <sys/resource.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -97,8 +99,12 @@ TEST(MatchingProcess, SameDisparityAsInProcessForEachSettings)
   EXPECT_EQ(process.starts(), 1u);
 }
 
-TEST_F(StartedChild, HasItsOwnSessionAndIdlePriority)
+TEST(MatchingProcess, LeadsItsOwnSessionAtTheGroupNiceItWasGiven)
 {
+  cv::Mat left, right, disparity;
+  texturedPair(left, right);
+  MatchingProcess process(SOFTTRACK_MATCHER, 13);
+  ASSERT_EQ(process.compute(twoStripes(), left, right, disparity), "");
   const pid_t pid = process.pid();
   ASSERT_GT(pid, 0);
   EXPECT_EQ(getsid(pid), pid) << "the matcher must lead a session (an autogroup) of its own";
@@ -109,8 +115,23 @@ TEST_F(StartedChild, HasItsOwnSessionAndIdlePriority)
   {
     std::string line;
     std::getline(autogroup, line);
-    EXPECT_NE(line.find("nice 19"), std::string::npos) << line;
+    EXPECT_NE(line.find("nice 13"), std::string::npos) << line;
   }
+  errno = 0;
+  EXPECT_EQ(getpriority(PRIO_PROCESS, static_cast<id_t>(pid)), 13);
+}
+
+TEST_F(StartedChild, RunsAtTheDefaultGroupNice)
+{
+  std::ifstream autogroup("/proc/" + std::to_string(process.pid()) + "/autogroup");
+  if (autogroup)
+  {
+    std::string line;
+    std::getline(autogroup, line);
+    EXPECT_NE(line.find("nice " + std::to_string(MatchingProcess::kDefaultGroupNice)), std::string::npos) << line;
+  }
+  errno = 0;
+  EXPECT_EQ(getpriority(PRIO_PROCESS, static_cast<id_t>(process.pid())), MatchingProcess::kDefaultGroupNice);
 }
 
 TEST_F(StartedChild, KilledCostsOnePairAndIsRestarted)
@@ -166,7 +187,7 @@ TEST(MatchingProcess, MissingOrHangingChildIsAnErrorNotAHang)
   ASSERT_EQ(write(fd, script.data(), script.size()), static_cast<ssize_t>(script.size()));
   close(fd);
   chmod(path, 0755);
-  MatchingProcess hanging(path, 0.5);
+  MatchingProcess hanging(path, MatchingProcess::kDefaultGroupNice, 0.5);
   const auto t0 = std::chrono::steady_clock::now();
   const std::string timeout = hanging.compute(twoStripes(), left, right, disparity);
   const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

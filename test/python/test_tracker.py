@@ -8,7 +8,7 @@ import pytest
 from softtrack import reinit
 from softtrack.config import TrackerConfig
 from softtrack.geometry import polygon_area, polygon_centroid, polygon_jaccard, polygon_mask
-from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker
+from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker, catch_up_stride
 
 
 def run(seq, mode, pace=0.0, **overrides):
@@ -391,3 +391,89 @@ def test_hop_bound_is_realtime_only_and_checked():
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="fewer_hops_inlier_share"):
             TrackerConfig(fewer_hops_inlier_share=bad)
+
+
+def test_catch_up_stride_follows_every_frame_until_eight_behind_then_strides():
+    assert catch_up_stride(0, 4) == 0
+    assert [catch_up_stride(b, 4) for b in (1, 2, 7)] == [1, 1, 1]
+    assert [catch_up_stride(b, 4) for b in (8, 15, 16, 24, 200)] == [2, 2, 3, 4, 4]
+    assert all(catch_up_stride(b, 1) == 1 for b in range(1, 300))
+    assert all(1 <= catch_up_stride(b, 50) <= b for b in range(1, 300))  # never past the newest
+
+
+def _catch_up_through(seq, max_stride, log):
+    """A worker's catch-up of the frame-0 AC's corners through the logged frames ``log``."""
+    import cv2
+    from softtrack.preprocess import preprocess
+    from softtrack.tracker import _Track, _Worker
+
+    cfg = TrackerConfig.preset("realtime", catchup_max_stride=max_stride)
+    grays = {k: preprocess(seq.frames[k], cfg).gray for k in [0, *log]}
+    polygon = (seq.polygon * cfg.scale).astype(np.float32)
+    pts = cv2.goodFeaturesToTrack(grays[0], 150, 0.01, 8, mask=polygon_mask(polygon, grays[0].shape))
+    pts = pts.reshape(-1, 2).astype(np.float32)
+    track = _Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(), n_started=len(pts),
+                   ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=1.0, hops=1)
+    worker = _Worker(cfg)
+    try:
+        for k in log:
+            worker.log_frame(k, grays[k])
+        lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
+        track, frame_at, _, steps, why = worker._catch_up(track, 0, grays[0], worker._generation, lk)
+    finally:
+        worker.stop()
+    return cfg, track, frame_at, steps, why
+
+
+@pytest.mark.parametrize("max_stride", [1, 4])
+def test_catch_up_reaches_the_newest_frame_in_fewer_steps_when_far_behind(panning_sequence, max_stride):
+    """59 frames behind (a worker starved under overload): every frame with a stride of 1, about a
+    quarter of the steps with 4, and the AC where the truth is either way."""
+    import cv2
+    from softtrack.geometry import transform_points
+
+    seq = panning_sequence
+    cfg, track, frame_at, steps, why = _catch_up_through(seq, max_stride, range(1, 60))
+    assert why == "" and track is not None and frame_at == 59
+    if max_stride == 1:
+        assert steps == 59
+    else:
+        assert steps <= 59 / 2.5, steps
+    h, _ = cv2.findHomography(track.ref_points, track.points, cv2.RANSAC, cfg.ransac_threshold)
+    got = transform_points(h, track.ref_polygon)
+    assert polygon_jaccard(got, seq.truth[59] * cfg.scale) > 0.95
+
+
+def test_catch_up_refuses_to_jump_frames_the_log_no_longer_holds(panning_sequence):
+    _, track, frame_at, steps, why = _catch_up_through(panning_sequence, 4, range(10, 20))
+    assert track is None and steps == 0 and frame_at == 0
+    assert "fell behind" in why
+
+
+def test_catch_up_stride_is_checked():
+    with pytest.raises(ValueError, match="catchup_max_stride"):
+        TrackerConfig(catchup_max_stride=0)
+
+
+def test_reinit_running_says_when_the_worker_re_initializes(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    try:
+        tr.init(seq.frames[0], seq.polygon)
+        tr.update(seq.frames[1])
+        assert not tr.reinit_running
+        tr.force_reinit()
+        tr.update(seq.frames[2])
+        assert tr.reinit_running  # handed to the worker by this very update
+        deadline = time.monotonic() + 20.0
+        while tr.reinit_running and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not tr.reinit_running
+    finally:
+        tr.close()
+    thesis = Tracker(TrackerConfig.preset("thesis"))
+    thesis.init(seq.frames[0], seq.polygon)
+    thesis.force_reinit()
+    thesis.update(seq.frames[1])
+    assert not thesis.reinit_running

@@ -32,7 +32,10 @@ time; a time jump back would end a rospy.Timer).
 
 Latency stays bounded: the subscriber keeps only the newest image (queue_size=1) and hands it to a
 processing thread through a one-slot mailbox; an image replaced before it was processed is counted
-as dropped.  Bad images get a throttled error naming the reason and are counted; the node lives on.
+as dropped.  Under sustained overload while the re-initialization worker runs, the processing
+thread waits ``~yield_to_reinit`` (default 1.0) times its last frame's time before the next one
+(softtrack.ros.reinit_pacing; 0 = never wait).  Bad images get a throttled error naming the
+reason and are counted; the node lives on.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
+from softtrack.ros.reinit_pacing import ReinitPacing
 from softtrack.srv import SetConstraint, SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
@@ -191,6 +195,7 @@ class TrackerNode:
         rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
         rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
         self.mailbox = Mailbox()
+        self.reinit_pacing = ReinitPacing(number_param("~yield_to_reinit", 1.0, float, 0.0))
         # watchdog (wall clock: a paused bag stops ROS time): no image for 2.5 frame periods (at
         # least ~watchdog_min_timeout) and the constraint is declared lost, again every
         # WATCHDOG_REPEAT while no image comes, also when none ever came (a restarted node)
@@ -294,10 +299,15 @@ class TrackerNode:
             msg = self.mailbox.take(0.5)
             if msg is None:
                 continue
+            t0 = time.monotonic()
+            self.reinit_pacing.frame_taken(self.mailbox.dropped)
             try:
                 self.process(msg)
             except Exception as exc:  # the node must outlive anything one image can do
                 self.count_error("bad_image", f"processing failed: {exc!r}")
+            wait = self.reinit_pacing.wait_after(time.monotonic() - t0, self.tracker.reinit_running)
+            if wait > 0:
+                time.sleep(wait)
             if not frozen and self.counts["processed"] >= 50:
                 # A full garbage collection walks every object of rospy, OpenCV, scikit-*: ~120k
                 # of them, 40-170 ms in which no frame is processed. Once warm (the worker has
@@ -570,7 +580,8 @@ class TrackerNode:
         bad = self.counts["bad_image"] + self.counts["size_change"] + self.counts["state_error"]
         st.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
         st.message = self.last_error if bad else "ok"
-        values = dict(self.counts, dropped=self.mailbox.dropped, defined=self.defined,
+        values = dict(self.counts, dropped=self.mailbox.dropped, waits_for_reinit=self.reinit_pacing.waits,
+                      defined=self.defined,
                       phase=self.tracker.phase, last_ms=round(self.last_ms, 2)
                       if not math.isnan(self.last_ms) else "nan")
         st.values = [KeyValue(k, str(v)) for k, v in values.items()]
