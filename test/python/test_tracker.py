@@ -304,9 +304,9 @@ def three_blackouts():
     """Three black-outs, the view jumping after each: three re-finds in a row."""
     from softtrack.synthetic import make_sequence, Motion
 
-    return make_sequence(100, Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0), (60, -40.0, 20.0),
-                                                            (90, 30.0, -25.0)]),
-                         blackouts=[(25, 30), (55, 60), (85, 90)])
+    return make_sequence(135, Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0), (65, -40.0, 20.0),
+                                                            (100, 30.0, -25.0)]),
+                         blackouts=[(25, 30), (60, 65), (95, 100)])
 
 
 @pytest.mark.parametrize("bound", [1, 0])
@@ -319,9 +319,11 @@ def test_refinds_stay_within_the_hop_bound(three_blackouts, bound):
     tr, results = run(seq, "realtime", pace=0.03, max_refind_hops=bound)
     hops = [r.refind_hops for r in results]
     assert hops[0] == 0 and all(h is None for h, r in zip(hops, results) if r.polygon is None)
-    for start, end in ((30, 55), (60, 85), (90, 100)):  # re-found after each black-out, and right
+    # re-found after each black-out, and right. How soon is the benchmark's business: within 8
+    # frames at this pace on an idle machine, 9-21 with two busy loops beside it; here 25
+    for start, end in ((30, 60), (65, 95), (100, 135)):
         back = [i for i in range(start, end) if results[i].polygon is not None]
-        assert back and back[0] <= start + 8, f"not re-found after frame {start}: {back[:3]}"
+        assert back and back[0] <= start + 25, f"not re-found after frame {start}: {back[:3]}"
         assert min(polygon_jaccard(results[i].polygon, seq.truth[i]) for i in back) >= 0.85
     claimed = [h for h in hops if h is not None]
     if bound:

@@ -54,3 +54,19 @@ def proc_rss_mb(pid: int) -> Optional[float]:
     except OSError:
         return None
     return None
+
+
+def workspace_problem() -> str:
+    """'' when this process can talk to softtrack's ROS graph (rospy, softtrack's generated
+    messages, roslaunch on PATH), else one line saying what is missing and what to do."""
+    import shutil
+
+    try:
+        import rospy  # noqa: F401
+        import softtrack.msg  # noqa: F401  (generated into the catkin workspace's devel space)
+    except ImportError as exc:
+        return (f"{exc}: source build/catkin_ws/devel/setup.bash first "
+                "(make demo, make bench-pipeline and make soak do)")
+    if shutil.which("roslaunch") is None:
+        return "roslaunch is not on PATH: source build/catkin_ws/devel/setup.bash first"
+    return ""

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softtrack.ros.graph import workspace_problem
 from softtrack.ros.xvfb import start_xvfb
 
 REPO = Path(__file__).resolve().parents[3]
@@ -309,6 +310,10 @@ def main(argv=None) -> int:
     args = ap.parse_intermixed_args(argv)
     if args.rate is None:
         args.rate = 0.5 if args.command == "demo" else 1.0
+    problem = workspace_problem()
+    if problem:
+        print(f"softtrack {args.command}: {problem}", file=sys.stderr)
+        return 2
     return run(args)
 
 

@@ -44,7 +44,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from softtrack.ros.graph import node_pids, proc_rss_mb
+from softtrack.ros.graph import node_pids, proc_rss_mb, workspace_problem
 from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
@@ -906,6 +906,10 @@ def main(argv=None) -> int:
     if args.rate <= 0 or not 0 <= args.right_offset_ms < 1000.0 / args.rate:
         print(f"softtrack soak: --rate must be > 0 and --right-offset-ms in [0, one period); got "
               f"{args.rate} Hz and {args.right_offset_ms} ms", file=sys.stderr)
+        return 2
+    problem = workspace_problem()
+    if problem:
+        print(f"softtrack soak: {problem}", file=sys.stderr)
         return 2
     for out in (args.json, args.answers):  # refused now, not after half an hour of run
         if out:
