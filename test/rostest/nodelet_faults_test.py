@@ -488,8 +488,8 @@ class NodeletFaultsTest(unittest.TestCase):
 
     def test_6_matching_process_killed(self):
         """Stereo matching runs in softtrack_stereo_matcher, a child of the manager that leads a
-        session (an autogroup) of its own at the lowest priority; killed, it costs a pair and is
-        started again, and the manager goes on."""
+        session (an autogroup) of its own at ~matching_nice (13 in nodelet_faults.test), in
+        SCHED_IDLE; killed, it costs a pair and is started again, and the manager goes on."""
         self.assertIsNotNone(self.good_cloud(30.0), "no cloud for the valid plane")
         pid = int(self.wait_counter("dense cloud", "matching process", 0))
         self.assertGreater(pid, 0, "no matching process: %s" % self.diagnostics["dense cloud"])
@@ -501,7 +501,7 @@ class NodeletFaultsTest(unittest.TestCase):
         self.assertEqual(thread_policy(pid, pid), 5, "the matcher is not SCHED_IDLE")
         if os.path.exists("/proc/%d/autogroup" % pid):
             with open("/proc/%d/autogroup" % pid) as f:
-                self.assertIn("nice 19", f.read())
+                self.assertIn("nice 13", f.read())
         starts = self.counter("dense cloud", "matching process starts")
         failed = self.counter("dense cloud", "dropped: matching failed")
         os.kill(pid, signal.SIGKILL)

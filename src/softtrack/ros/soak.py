@@ -907,10 +907,6 @@ def main(argv=None) -> int:
         print(f"softtrack soak: --rate must be > 0 and --right-offset-ms in [0, one period); got "
               f"{args.rate} Hz and {args.right_offset_ms} ms", file=sys.stderr)
         return 2
-    problem = workspace_problem()
-    if problem:
-        print(f"softtrack soak: {problem}", file=sys.stderr)
-        return 2
     for out in (args.json, args.answers):  # refused now, not after half an hour of run
         if out:
             try:
@@ -919,6 +915,10 @@ def main(argv=None) -> int:
             except OSError as exc:
                 print(f"softtrack soak: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
                 return 2
+    problem = workspace_problem()
+    if problem:
+        print(f"softtrack soak: {problem}", file=sys.stderr)
+        return 2
     scene = Path(args.scene).resolve()
     ensure_scene(scene, args.scenario, args.frames)
     procs = Processes()
