@@ -16,7 +16,7 @@ preset switches it off.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional, Union
 
 import cv2
 import numpy as np
@@ -101,9 +101,12 @@ class SceneMotion:
             return None
         return points, ref_points, h
 
-    def update(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> Optional[Prediction]:
+    def update(self, gray: np.ndarray,
+               mask: Union[None, np.ndarray, Callable[[], np.ndarray]] = None) -> Optional[Prediction]:
         """Moves the scene model to ``gray``; returns the AC prediction, or None while the scene
-        itself cannot be followed (and for good once it has been gone for scene_max_gap frames)."""
+        itself cannot be followed (and for good once it has been gone for scene_max_gap frames).
+        ``mask`` (where new corners may be taken) may be a function that computes it: it is needed
+        only in the frames that replenish the corners."""
         cfg = self.config
         if self.lost:
             return None
@@ -120,7 +123,7 @@ class SceneMotion:
         self.points, self.ref_points, self.h = found
         self.prev, self.gap = gray, 0
         if len(self.points) < 0.5 * cfg.scene_points:  # replenish, reference positions via H^-1
-            new = self._corners(gray, mask)
+            new = self._corners(gray, mask() if callable(mask) else mask)
             if len(new):
                 far = np.min(np.linalg.norm(new[:, None] - self.points[None], axis=2), axis=1) > 6
                 new = new[far]

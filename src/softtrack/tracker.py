@@ -322,14 +322,21 @@ class Tracker:
         """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
         if self._scene is None:
             return False
-        pred = self._scene.update(p.gray, tissue_mask(p.color, self.config))
+        tissue = []
+
+        def tissue_of_this_frame():  # the HSV conversion (~1 ms at 640x360) only when needed, once
+            if not tissue:
+                tissue.append(tissue_mask(p.color, self.config))
+            return tissue[0]
+
+        pred = self._scene.update(p.gray, tissue_of_this_frame)
         if pred is None:
             if self._scene.lost:
                 self._scene = None  # the scene is gone for good: only template matching can help now
             return False
         if not pred.accepted or not self._size_consistent(pred.polygon):
             return False
-        mask = geometry.polygon_mask(pred.polygon, p.gray.shape) & tissue_mask(p.color, self.config)
+        mask = geometry.polygon_mask(pred.polygon, p.gray.shape) & tissue_of_this_frame()
         pts = corner_points(p.gray, mask, self.config.max_trackers)
         if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
             return False

@@ -42,3 +42,35 @@ def test_the_cropped_check_equals_the_whole_frame_one():
 def test_an_empty_mask_scores_zero():
     gray = np.zeros((360, 640), np.uint8)
     assert appearance_score(gray, _smooth(gray), np.eye(3), np.zeros_like(gray), 16, 0.7) == 0.0
+
+
+def test_a_mask_given_as_a_function_is_computed_only_to_replenish_and_gives_the_same_prediction():
+    """The tracker passes the tissue mask as a function: its HSV conversion is then paid only in the
+    frames that take new corners, and the predictions are those of the mask itself."""
+    from softtrack.config import TrackerConfig
+    from softtrack.scene_motion import SceneMotion
+
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur((rng.random((400, 720)) * 255).astype(np.uint8), (0, 0), 2.0)
+    frames = [np.ascontiguousarray(texture[20 + k:380 + k, 30 + 2 * k:670 + 2 * k]) for k in range(12)]
+    mask = np.zeros((360, 640), np.uint8)
+    mask[:, 320:] = 255  # new corners only on the right half
+    polygon = np.array([[250, 130], [390, 130], [390, 230], [250, 230]], float)
+    cfg = TrackerConfig()
+    with_array, with_function = (SceneMotion(frames[0], polygon, cfg) for _ in range(2))
+    calls = []
+
+    def mask_function():
+        calls.append(1)
+        return mask
+
+    for k, f in enumerate(frames[1:], 1):
+        if k == 6:  # most corners lost: the next update replenishes
+            for s in (with_array, with_function):
+                s.points, s.ref_points = s.points[:20], s.ref_points[:20]
+        a, b = with_array.update(f, mask), with_function.update(f, mask_function)
+        assert a is not None and b is not None
+        np.testing.assert_array_equal(a.polygon, b.polygon)
+        assert a.score == b.score
+        np.testing.assert_array_equal(with_array.points, with_function.points)
+    assert len(calls) == 1, "the mask is computed in the replenishing frame only"
