@@ -84,10 +84,10 @@ private:
   int queue_size_ = 5;
   int sync_queue_size_ = 10;
   double sync_check_period_ = 5.0;
-  int matching_nice_ = 10;
+  int matching_nice_ = MatchingProcess::kDefaultGroupNice;
   bool matching_idle_ = true;
   int matching_threads_ = 2;  ///< stripes matched in parallel by the matching thread's own threads
-  bool use_matching_process_ = false;  ///< SGBM in softtrack_stereo_matcher, a child process
+  bool use_matching_process_ = true;  ///< SGBM in softtrack_stereo_matcher, a child process
   std::string matcher_executable_;
 
   // ROS interfaces.
@@ -151,6 +151,7 @@ private:
   void updateMatcherStats();  ///< the child's pid and starts, for diagnostics (matching thread)
   std::atomic<int> matcher_pid_{ 0 };
   std::atomic<uint64_t> matcher_starts_{ 0 };
+  std::atomic<bool> matching_fell_back_{ false };  ///< the child could not start: matching stays here
   sensor_msgs::CameraInfo maps_left_info_, maps_right_info_;
   int maps_factor_ = 0;
   RectifyMaps left_maps_, right_maps_;

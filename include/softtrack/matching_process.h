@@ -15,6 +15,7 @@
 // 16-bit disparity out: ~1 MB a pair at 640x360, well under a millisecond to copy).
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 #include <string>
 #include <sys/types.h>
@@ -26,9 +27,15 @@
 namespace softtrack
 {
 
+/// `nice` within 0-19, the values a process may give itself (a lower one needs privilege).
+inline int clampNice(int nice)
+{
+  return std::max(0, std::min(19, nice));
+}
+
 /// Lowers the priority of the calling process for background work: its own session (so its own
 /// autogroup, when the kernel has them), that group's and the process's nice set to `nice`
-/// (0-19, clamped), and SCHED_IDLE for the calling thread (threads it creates inherit it). Each
+/// (clampNice), and SCHED_IDLE for the calling thread (threads it creates inherit it). Each
 /// step is best effort; the return value says which steps failed ("" if none).
 std::string becomeBackgroundProcess(int nice);
 
@@ -44,8 +51,9 @@ class MatchingProcess
 public:
   static constexpr int kDefaultGroupNice = 10;
 
-  /// `group_nice` (0-19) is the nice of the child's scheduling group: its weight against each other
-  /// group (roslaunch's nodes) when the cores are contended, 1024 / 1.25^nice (nice 10: 110).
+  /// `group_nice` (0-19; the child clamps it) is the nice of the child's scheduling group: its
+  /// weight against each other group (roslaunch's nodes) when the cores are contended,
+  /// 1024 / 1.25^nice (nice 10: 110).
   explicit MatchingProcess(std::string executable, int group_nice = kDefaultGroupNice,
                            double timeout_seconds = 10.0);
   ~MatchingProcess();

@@ -114,9 +114,9 @@ void DenseCloudNodelet::onInit()
   // how far matching yields to the tracker: the nice of the matching thread in this process, or,
   // with ~matching_process, of the child's scheduling group (matching_process.h)
   private_nh.param("matching_nice", matching_nice_, MatchingProcess::kDefaultGroupNice);
-  if (matching_nice_ < 0 || matching_nice_ > 19)
+  if (clampNice(matching_nice_) != matching_nice_)
   {
-    const int clamped = std::max(0, std::min(19, matching_nice_));
+    const int clamped = clampNice(matching_nice_);
     NODELET_ERROR("dense cloud: ~matching_nice must be 0-19 (a process may only lower its own priority), "
                   "not %d: using %d", matching_nice_, clamped);
     matching_nice_ = clamped;
@@ -658,6 +658,7 @@ void DenseCloudNodelet::matchingLoop()
     {
       NODELET_WARN("dense cloud: stereo matching stays in the manager's process: %s", error.c_str());
       matching_process_.reset();
+      matching_fell_back_ = true;
     }
     else
     {
@@ -850,8 +851,10 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
   status.add("subscribed", subscribed_ ? "yes" : "no");
   const int matcher_pid = matcher_pid_;
-  status.add("matching process", matcher_pid > 0 ? std::to_string(matcher_pid) :
-                                 (use_matching_process_ ? "none (matching in the manager)" : "off"));
+  // the child's PID; 0 between a dead child and the next pair, which starts another
+  status.add("matching process", !use_matching_process_ ? std::string("off") :
+                                 matching_fell_back_ ? std::string("none (matching in the manager)") :
+                                                       std::to_string(matcher_pid));
   status.add("matching process starts", static_cast<uint64_t>(matcher_starts_));
 }
 

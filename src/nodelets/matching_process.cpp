@@ -108,7 +108,7 @@ std::string errnoText(const char* what)
 
 std::string becomeBackgroundProcess(int nice)
 {
-  nice = std::max(0, std::min(19, nice));
+  nice = clampNice(nice);
   std::string failed;
   if (setsid() < 0)
     failed += " setsid (" + std::string(std::strerror(errno)) + ")";
@@ -181,8 +181,7 @@ int serveMatching(int fd)
 }
 
 MatchingProcess::MatchingProcess(std::string executable, int group_nice, double timeout_seconds)
-  : executable_(std::move(executable)), group_nice_(std::max(0, std::min(19, group_nice)))
-  , timeout_seconds_(timeout_seconds)
+  : executable_(std::move(executable)), group_nice_(group_nice), timeout_seconds_(timeout_seconds)
 {
 }
 
@@ -208,10 +207,11 @@ std::string MatchingProcess::start()
   posix_spawn_file_actions_t actions;
   posix_spawn_file_actions_init(&actions);
   posix_spawn_file_actions_adddup2(&actions, child_end, kServerFd);
+  const std::string server_fd = std::to_string(kServerFd);
   const std::string parent = std::to_string(getpid());
   const std::string nice = std::to_string(group_nice_);
   std::vector<char*> argv = { const_cast<char*>(executable_.c_str()), const_cast<char*>("--fd"),
-                              const_cast<char*>("3"), const_cast<char*>("--parent"),
+                              const_cast<char*>(server_fd.c_str()), const_cast<char*>("--parent"),
                               const_cast<char*>(parent.c_str()), const_cast<char*>("--nice"),
                               const_cast<char*>(nice.c_str()), nullptr };
   pid_t pid = 0;

@@ -99,6 +99,25 @@ TEST(MatchingProcess, SameDisparityAsInProcessForEachSettings)
   EXPECT_EQ(process.starts(), 1u);
 }
 
+TEST(MatchingProcess, NiceIsClampedToWhatAProcessMayGiveItself)
+{
+  EXPECT_EQ(softtrack::clampNice(-3), 0);
+  EXPECT_EQ(softtrack::clampNice(0), 0);
+  EXPECT_EQ(softtrack::clampNice(10), 10);
+  EXPECT_EQ(softtrack::clampNice(19), 19);
+  EXPECT_EQ(softtrack::clampNice(25), 19);
+}
+
+TEST(MatchingProcess, AGroupNiceOutOfRangeIsClampedByTheChild)
+{
+  cv::Mat left, right, disparity;
+  texturedPair(left, right);
+  MatchingProcess process(SOFTTRACK_MATCHER, 40);
+  ASSERT_EQ(process.compute(twoStripes(), left, right, disparity), "");
+  errno = 0;
+  EXPECT_EQ(getpriority(PRIO_PROCESS, static_cast<id_t>(process.pid())), 19);
+}
+
 TEST(MatchingProcess, LeadsItsOwnSessionAtTheGroupNiceItWasGiven)
 {
   cv::Mat left, right, disparity;
