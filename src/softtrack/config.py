@@ -200,8 +200,8 @@ class TrackerConfig:
     #: every frame while it is fewer than 8 behind, as at 25 Hz, and strides once further behind: the
     #: worker shares the cores with the tracking thread, and under 2x overload (the tracking thread
     #: logging ~70 frames a second) following each frame never reached the newest one; the log's
-    #: oldest frames then dropped out, the catch-up jumped the gap, and 2-6 s later the AC came out
-    #: at 0.02-16x the drawn area (docs/performance.md, ninth round). 1 = every frame.
+    #: oldest frames then dropped out, the catch-up jumped the gap, and 1.5-6 s later the AC came out
+    #: at 0.00-28x the drawn area (docs/performance.md, ninth round). 1 = every frame.
     catchup_max_stride: int = 4
 
     def __post_init__(self) -> None:

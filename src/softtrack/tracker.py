@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import os
 import threading
 import time
@@ -322,13 +323,8 @@ class Tracker:
         """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
         if self._scene is None:
             return False
-        tissue = []
-
-        def tissue_of_this_frame():  # the HSV conversion (~1 ms at 640x360) only when needed, once
-            if not tissue:
-                tissue.append(tissue_mask(p.color, self.config))
-            return tissue[0]
-
+        # the HSV conversion (~1 ms at 640x360) only in the frames that need the mask, once
+        tissue_of_this_frame = functools.cache(lambda: tissue_mask(p.color, self.config))
         pred = self._scene.update(p.gray, tissue_of_this_frame)
         if pred is None:
             if self._scene.lost:

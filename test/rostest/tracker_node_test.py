@@ -184,6 +184,7 @@ class TrackerNodeTest(unittest.TestCase):
                                    ("tracker_node", "gil_switch_interval", "0"),
                                    ("tracker_node", "heap_trim_period", "soon"),
                                    ("tracker_node", "warm_up_size", "[0, 1]"),
+                                   ("tracker_node", "yield_to_reinit", "-1"),
                                    ("tool_distance_node", "heap_trim_period", "soon")):
             out = subprocess.run(["rosrun", "softtrack", node, "__name:=softtrack_bad_param",
                                   f"_{param}:={value}"], capture_output=True, text=True, timeout=60)
