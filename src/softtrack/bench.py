@@ -5,7 +5,7 @@ short black-out every ``--every`` frames and a jump of the view after it, so eac
 re-initialization.  Frames are fed at ``--fps`` like a camera would (the realtime mode's worker
 runs while frames keep arriving).  Printed: per-frame time (median, p99, max) for tracking frames,
 for frames during re-initialization and for all frames; the duration of re-initializations; the
-machine.  A benchmark, not a test: it asserts nothing.
+machine, and how fast its host is right now (``host_reference_ms``).  A benchmark, not a test: it asserts nothing.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import time
+from typing import Optional
 
 import numpy as np
 
@@ -46,6 +47,40 @@ def machine() -> str:
     import cv2
     return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
             f"Python {platform.python_version()}, OpenCV {cv2.__version__}")
+
+
+def host_reference_ms(repeats: int = 200) -> float:
+    """Median time (ms) of a fixed OpenCV workload on one thread: a Lab round trip and a 5x5 blur of
+    one seeded 640x360 colour image, what the tracker's pre-processing spends most of its time on.
+
+    A virtual machine's host may be busier at one time than another: the same code then runs
+    slower, and a latency figure means little without this one beside it (on the project's 2-core
+    VM the same workload took 1.6-2.7 ms at different times of one evening). Independent of
+    softtrack's code, so that it stays comparable across versions."""
+    import cv2
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, not {repeats}")
+    image = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 256, (360, 640, 3), dtype=np.uint8),
+                             (0, 0), 3.0)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        times = []
+        for _ in range(repeats + 5):  # 5 first calls (allocation, caches) not counted
+            t0 = time.perf_counter()
+            lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)
+            cv2.GaussianBlur(cv2.cvtColor(lab, cv2.COLOR_LAB2BGR), (5, 5), 0)
+            times.append((time.perf_counter() - t0) * 1000.0)
+    finally:
+        cv2.setNumThreads(threads)
+    return float(np.median(times[5:]))
+
+
+def host_line(reference_ms: Optional[float] = None) -> str:
+    """The machine and the host reference (measured now unless given), as the benchmarks print them."""
+    ref = host_reference_ms() if reference_ms is None else reference_ms
+    return (f"machine: {machine()}; host reference {ref:.2f} ms "
+            f"(softtrack.bench.host_reference_ms: higher = a slower or busier host)")
 
 
 def stats(values) -> dict:
@@ -122,14 +157,14 @@ def run(args) -> int:
     if bad or args.frames < 10 or args.every < 5:
         raise UserError(f"--modes takes {','.join(MODES)}; --frames >= 10; --every >= 5")
     seq = iter_blackout_sequence(args.frames, (w, h), every=args.every)
-    out = {"machine": machine(), "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, "
+    out = {"machine": machine(), "host_reference_ms": host_reference_ms(), "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, "
                                           f"black-out every {args.every}", "modes": []}
     for mode in modes:
         out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps, seq.blackout))
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"machine: {out['machine']}")
+    print(host_line(out["host_reference_ms"]))
     print(f"input:   {out['input']}")
     print(f"{'mode':9} {'frames':22} {'n':>5} {'median ms':>10} {'p99 ms':>9} {'max ms':>9}")
     for m in out["modes"]:

@@ -160,6 +160,13 @@ class TrackerConfig:
     #: it once it looks as before (softtrack.scene_motion; thesis: no such path)
     scene_recovery: bool = True
     scene_points: int = 300  #: corners of the whole frame followed
+    #: LK window of the scene's corners. Smaller than lk_window: these corners only have to give one
+    #: homography of the whole view (RANSAC drops the few that slip), not follow local deformation,
+    #: and LK's time per corner grows with the window's area. 11 instead of 21 took the tracker's
+    #: median in `reinit` frames of exp5 from 13-19 to 9-12 ms (`make bench-pipeline`) with the
+    #: suite's Jaccard and the re-claims after black-outs (`softtrack bench`) unchanged; lk_window
+    #: 15 for the AC's trackers instead lost 0.01 on exp5 (docs/performance.md, tenth round).
+    scene_lk_window: int = 11
     scene_min_points: int = 20
     #: frames the whole view may be gone (instrument at the lens, smoke) before the scene is given up
     scene_max_gap: int = 250
@@ -260,8 +267,9 @@ class TrackerConfig:
                 f"reinit_method must be one of {', '.join(REINIT_METHODS)}, not {self.reinit_method!r}")
         if not 0.05 <= self.scale <= 1.0:
             raise ValueError(f"scale must be in [0.05, 1], not {self.scale}")
-        if self.gaussian_ksize % 2 == 0 or self.lk_window % 2 == 0:
-            raise ValueError("gaussian_ksize and lk_window must be odd")
+        for name in ("gaussian_ksize", "lk_window", "scene_lk_window"):
+            if getattr(self, name) % 2 == 0:
+                raise ValueError(f"{name} must be odd, not {getattr(self, name)}")
         if not 0.0 < self.canny_low <= self.canny_high <= 1.0:
             raise ValueError("need 0 < canny_low <= canny_high <= 1")
         if not 0.0 < self.reliability_accept <= self.reliability_green <= 1.0:

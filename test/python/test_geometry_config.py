@@ -82,3 +82,5 @@ def test_config_from_ros_style_mapping():
         TrackerConfig.preset("fast")
     with pytest.raises(ValueError):
         TrackerConfig(scale=3.0)
+    with pytest.raises(ValueError, match="scene_lk_window must be odd"):
+        TrackerConfig(scene_lk_window=10)

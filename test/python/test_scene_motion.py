@@ -74,3 +74,30 @@ def test_a_mask_given_as_a_function_is_computed_only_to_replenish_and_gives_the_
         assert a.score == b.score
         np.testing.assert_array_equal(with_array.points, with_function.points)
     assert len(calls) == 1, "the mask is computed in the replenishing frame only"
+
+
+def test_the_scene_window_follows_the_view_and_a_jump_after_a_black_out():
+    """The scene's corners have their own, smaller LK window (scene_lk_window): with it the
+    prediction still follows a steady pan to a fraction of a pixel, and still finds the view after a
+    black frame and a jump of 24 px (the pyramid's coarse levels carry it)."""
+    from softtrack.config import TrackerConfig
+    from softtrack.scene_motion import SceneMotion
+
+    rng = np.random.default_rng(5)
+    texture = cv2.GaussianBlur((rng.random((480, 800)) * 255).astype(np.uint8), (0, 0), 2.0)
+
+    def view(dx, dy):  # the camera moved by (dx, dy): the content moves by (-dx, -dy)
+        return np.ascontiguousarray(texture[40 + dy:400 + dy, 40 + dx:680 + dx])
+
+    polygon = np.array([[250, 130], [390, 130], [390, 230], [250, 230]], float)
+    cfg = TrackerConfig()
+    assert cfg.scene_lk_window < cfg.lk_window
+    scene = SceneMotion(view(0, 0), polygon, cfg)
+    for k in range(1, 9):
+        pred = scene.update(view(2 * k, k))
+        assert pred is not None and pred.accepted
+        np.testing.assert_allclose(pred.polygon, polygon - [2 * k, k], atol=0.5)
+    assert scene.update(np.zeros_like(view(0, 0))) is None  # the view is gone for a frame
+    pred = scene.update(view(16 + 24, 8 + 12))
+    assert pred is not None and pred.accepted
+    np.testing.assert_allclose(pred.polygon, polygon - [40, 20], atol=0.5)

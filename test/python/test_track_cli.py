@@ -133,7 +133,7 @@ def test_bench_prints_median_and_p99(tmp_path):
     proc = run_cli("bench", "--frames", 30, "--every", 15, "--size", "640x360", "--fps", 0, "--json")
     assert proc.returncode == 0, proc.stderr
     figures = json.loads(proc.stdout)
-    assert "cores" in figures["machine"]
+    assert "cores" in figures["machine"] and figures["host_reference_ms"] > 0
     modes = {m["mode"]: m for m in figures["modes"]}
     assert set(modes) == {"realtime", "templates", "thesis"}
     for m in modes.values():
@@ -142,3 +142,14 @@ def test_bench_prints_median_and_p99(tmp_path):
         # attempt may still be running when the 29 frames (fed as fast as possible) are over
         assert m["reinit_frame_ms"]["n"] >= 1
     assert modes["thesis"]["reinit_attempts"] >= 1
+
+
+def test_host_reference_is_a_positive_time_and_leaves_opencv_threads_alone():
+    import cv2
+    from softtrack.bench import host_line, host_reference_ms
+    before = cv2.getNumThreads()
+    assert 0 < host_reference_ms(repeats=5) < 1000
+    assert cv2.getNumThreads() == before  # it runs on one thread, then gives back the caller's setting
+    assert "host reference 1.50 ms" in host_line(1.5)
+    with pytest.raises(ValueError, match="repeats"):
+        host_reference_ms(repeats=0)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softtrack.bench import host_line, host_reference_ms
 from softtrack.ros.graph import workspace_problem
 from softtrack.ros.xvfb import start_xvfb
 
@@ -108,6 +109,7 @@ def run(args) -> int:
     os.environ["ROS_MASTER_URI"] = env["ROS_MASTER_URI"]
     procs = Processes()
     want_rviz = args.command == "demo"
+    reference_before = None if want_rviz else host_reference_ms()  # before anything is started
     try:
         if want_rviz and not env.get("DISPLAY"):
             try:
@@ -131,6 +133,7 @@ def run(args) -> int:
         procs.stop_all()
     if want_rviz:
         return score(out, scene, figures)
+    print(f"{host_line(reference_before)} before the run, {host_reference_ms():.2f} ms after it")
     print_latency(figures)
     return 0
 
