@@ -24,7 +24,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -38,6 +37,7 @@ from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector, shi_tomasi_corners
 from softtrack.model_buffer import ModelBuffer, Template, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
+from softtrack.priority import lower_current_thread
 from softtrack.reinit import ReinitOutcome, reinitialize
 from softtrack.scene_motion import SceneMotion
 
@@ -603,10 +603,7 @@ class _Worker:
         # softtrack (a node would start ~2 s later) or by the first re-initialization (late by as much)
         import sklearn.cluster  # noqa: F401
         if cfg.worker_nice > 0:
-            try:  # Linux: a thread's nice value is its own (threading.get_native_id is its TID)
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, cfg.worker_nice))
-            except (OSError, AttributeError):
-                pass
+            lower_current_thread(cfg.worker_nice)
         detector = make_detector(cfg)
         lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))

@@ -14,7 +14,10 @@ one line per bag frame: frames without an ActiveConstraint are written as phase 
 ``report/`` (`softtrack evaluate` against the bag's ground truth), ``overlay.mp4`` (the surgeon's
 overlay as published) and ``rviz.png`` (a screenshot of rviz).  ``bench`` prints the latency from
 a raw left image's arrival to its ActiveConstraint (wall clock, median and p99) and the rate of
-constraint messages against input frames.
+constraint messages against input frames, and writes ``latency.jsonl`` in OUT: one line per input
+frame in arrival order (``stamp_ns``, ``arrival_s`` from the first frame, ``rectified_ms`` and
+``latency_ms`` from its arrival, or null when there was none, ``phase``, ``tracker_ms``), to see
+where in the bag a run's slowest frames were.
 """
 
 from __future__ import annotations
@@ -135,7 +138,29 @@ def run(args) -> int:
         return score(out, scene, figures)
     print(f"{host_line(reference_before)} before the run, {host_reference_ms():.2f} ms after it")
     print_latency(figures)
+    rows = out / "latency.jsonl"
+    rows.write_text("".join(json.dumps(r) + "\n" for r in latency_rows(figures)))
+    print(f"per-frame latency: {rows}")
     return 0
+
+
+def latency_rows(figures) -> list:
+    """One dict per input frame, in arrival order: its stamp, arrival (s from the first), the
+    latency to its rectified image and to its ActiveConstraint (ms, None when none came)."""
+    arrivals, answers, rect = figures["arrivals"], figures["answers"], figures.get("rectified", {})
+    if not arrivals:
+        return []
+    t0 = min(arrivals.values())
+    rows = []
+    for stamp, t_in in sorted(arrivals.items(), key=lambda kv: kv[1]):
+        answer = answers.get(stamp)
+        rows.append({
+            "stamp_ns": stamp, "arrival_s": round(t_in - t0, 4),
+            "rectified_ms": round((rect[stamp] - t_in) * 1000.0, 2) if stamp in rect else None,
+            "latency_ms": round((answer[0] - t_in) * 1000.0, 2) if answer else None,
+            "phase": answer[1].phase if answer else None,
+            "tracker_ms": round(float(answer[1].processing_ms), 2) if answer else None})
+    return rows
 
 
 def record(out: Path, gt, env, want_rviz: bool, args):

@@ -63,6 +63,7 @@ from softtrack.config import TrackerConfig
 from softtrack.geometry import PolygonError, validate_polygon
 from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
+from softtrack.priority import lower_current_thread
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.reinit_pacing import ReinitPacing
@@ -83,6 +84,9 @@ KEYFRAMES, KEYFRAME_PERIOD = 60, 1.0
 WATCHDOG_REPEAT = 1.0
 ENCODINGS = {"bgr8": None, "rgb8": "RGB2BGR", "bgra8": "BGRA2BGR", "rgba8": "RGBA2BGR"}
 RESTORE_MODES = ("session", "always", "never")
+#: the nice value of the thread that writes a definition to ~state_dir: the lowest priority, so that
+#: it takes only CPU time the frames do not need (it is a few ms of work, done once per definition)
+PERSIST_NICE = 19
 
 
 def strip_frame_id(frame_id: str) -> str:
@@ -516,6 +520,9 @@ class TrackerNode:
         poly, frame = np.array(poly, float), frame.copy()
 
         def write():
+            # PNG encoding and three fsyncs, right after a definition: at normal priority they
+            # delayed the first frames' answers by 20-40 ms in 2 of 3 runs of make bench-pipeline
+            lower_current_thread(PERSIST_NICE)
             with self.save_lock:
                 if seq != self.save_seq:
                     return  # a newer definition is waiting to be written

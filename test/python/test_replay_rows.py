@@ -1,0 +1,25 @@
+"""softtrack.ros.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
+from types import SimpleNamespace
+
+from softtrack.ros.replay import latency_rows
+
+
+def test_rows_in_arrival_order_with_the_frames_never_answered():
+    figures = {
+        "arrivals": {300: 10.080, 100: 10.000, 200: 10.040},
+        "rectified": {100: 10.006, 200: 10.047},
+        "answers": {100: (10.020, SimpleNamespace(phase="tracking", processing_ms=8.25)),
+                    300: (10.121, SimpleNamespace(phase="reinit", processing_ms=11.5)),
+                    999: (10.2, SimpleNamespace(phase="lost", processing_ms=0.0))},  # the watchdog's
+    }
+    rows = latency_rows(figures)
+    assert [r["stamp_ns"] for r in rows] == [100, 200, 300]
+    assert rows[0] == {"stamp_ns": 100, "arrival_s": 0.0, "rectified_ms": 6.0, "latency_ms": 20.0,
+                       "phase": "tracking", "tracker_ms": 8.25}
+    assert rows[1]["latency_ms"] is None and rows[1]["phase"] is None and rows[1]["rectified_ms"] == 7.0
+    assert rows[2]["rectified_ms"] is None and rows[2]["latency_ms"] == 41.0
+    assert rows[2]["arrival_s"] == 0.08
+
+
+def test_no_frames_no_rows():
+    assert latency_rows({"arrivals": {}, "answers": {}}) == []
