@@ -5,7 +5,8 @@ short black-out every ``--every`` frames and a jump of the view after it, so eac
 re-initialization.  Frames are fed at ``--fps`` like a camera would (the realtime mode's worker
 runs while frames keep arriving).  Printed: per-frame time (median, p99, max) for tracking frames,
 for frames during re-initialization and for all frames; the duration of re-initializations; the
-machine, and how fast its host is right now (``host_reference_ms``).  A benchmark, not a test: it asserts nothing.
+machine, and how fast its host is right now (``host_reference_ms``).  A benchmark, not a test: it
+asserts nothing.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def host_reference_ms(repeats: int = 200) -> float:
 
     A virtual machine's host may be busier at one time than another: the same code then runs
     slower, and a latency figure means little without this one beside it (on the project's 2-core
-    VM the same workload took 1.6-2.7 ms at different times of one evening). Independent of
+    VM this workload took 2.8-5.5 ms at different times of one night, 14 Dec 2026). Independent of
     softtrack's code, so that it stays comparable across versions."""
     import cv2
     if repeats < 1:
@@ -157,8 +158,9 @@ def run(args) -> int:
     if bad or args.frames < 10 or args.every < 5:
         raise UserError(f"--modes takes {','.join(MODES)}; --frames >= 10; --every >= 5")
     seq = iter_blackout_sequence(args.frames, (w, h), every=args.every)
-    out = {"machine": machine(), "host_reference_ms": host_reference_ms(), "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, "
-                                          f"black-out every {args.every}", "modes": []}
+    out = {"machine": machine(), "host_reference_ms": host_reference_ms(),
+           "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, black-out every {args.every}",
+           "modes": []}
     for mode in modes:
         out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps, seq.blackout))
     if args.json:

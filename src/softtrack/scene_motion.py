@@ -78,7 +78,9 @@ class SceneMotion:
         # lens, dense smoke) the scene is looked for again from there, for up to scene_max_gap frames
         self.anchor = (gray, self.points.copy(), self.ref_points.copy())
         self.gap = 0
-        self._lk = dict(winSize=(config.scene_lk_window, config.scene_lk_window), maxLevel=config.lk_levels - 1,
+        # its own window, smaller than the AC trackers': see TrackerConfig.scene_lk_window
+        self._lk = dict(winSize=(config.scene_lk_window, config.scene_lk_window),
+                        maxLevel=config.lk_levels - 1,
                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
 
     def _corners(self, gray: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:

@@ -136,6 +136,8 @@ def run(args) -> int:
         procs.stop_all()
     if want_rviz:
         return score(out, scene, figures)
+    # "after" is taken right after the launched processes were stopped (on 14 Dec 2026 it read
+    # higher than "before" in 14 of 21 runs): "before" is the one to compare runs by
     print(f"{host_line(reference_before)} before the run, {host_reference_ms():.2f} ms after it")
     print_latency(figures)
     rows = out / "latency.jsonl"
