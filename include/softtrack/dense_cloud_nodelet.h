@@ -5,14 +5,18 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <deque>
 #include <map>
 #include <memory>
 #include <mutex>
 #include <set>
 #include <string>
 #include <thread>
+#include <utility>
+#include <vector>
 
 #include <boost/shared_ptr.hpp>
+#include <boost/weak_ptr.hpp>
 #include <diagnostic_updater/diagnostic_updater.h>
 #include <dynamic_reconfigure/server.h>
 #include <image_geometry/stereo_camera_model.h>
@@ -46,6 +50,8 @@ private:
   using ApproximatePolicy =
       message_filters::sync_policies::ApproximateTime<Image, Image, CameraInfo, CameraInfo>;
   using ExactPolicy = message_filters::sync_policies::ExactTime<Image, Image, CameraInfo, CameraInfo>;
+  /// The left image with its own camera_info: one camera stamps both alike (as image_proc assumes).
+  using LeftPolicy = message_filters::sync_policies::ExactTime<Image, CameraInfo>;
 
   void onInit() override;
   /// Subscribe to the inputs while any output has a subscriber, unsubscribe otherwise.
@@ -57,6 +63,31 @@ private:
   /// resets the synchronizer first.
   template <int Input, class Message>
   void onInput(const boost::shared_ptr<const Message>& msg);
+  /// The left synchronizer's callback (under sync_mutex_): queues the pair for onLeftPair.
+  void leftPairCallback(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::CameraInfoConstPtr& info);
+  /// A left image and its camera_info: rectified and published at once, in the callback's thread,
+  /// without waiting for the right image (the tracker needs only this one).
+  void onLeftPair(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::CameraInfoConstPtr& info);
+  /// The left image rectified at the working resolution, as both paths use it.
+  struct LeftRect
+  {
+    boost::weak_ptr<const Image> source;  // which input it came from (not kept alive by the cache)
+    int factor = 0;
+    sensor_msgs::ImagePtr msg;  // read only once made
+    cv::Mat image;              // shares msg's buffer
+    cv::Matx34d projection;     // of the rectified, downsampled left camera
+    bool published = false;
+  };
+  /// Why a left image cannot be rectified: a drop reason (as drop() counts them) and its detail.
+  struct Refusal
+  {
+    std::string reason, detail;
+  };
+  /// The rectified left image of `image` at `factor`, from the cache or made now (and cached);
+  /// nullptr with `refusal` set when the image or its camera_info is unusable. Caller holds
+  /// left_mutex_; the pointer is valid until the lock is released.
+  LeftRect* leftRect(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::CameraInfoConstPtr& info,
+                     int factor, Refusal& refusal);
   void stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
                       const sensor_msgs::ImageConstPtr& right_image,
                       const sensor_msgs::CameraInfoConstPtr& left_info,
@@ -96,7 +127,9 @@ private:
   message_filters::Subscriber<CameraInfo> left_info_sub_, right_info_sub_;
   std::shared_ptr<message_filters::Synchronizer<ApproximatePolicy>> approximate_sync_filter_;
   std::shared_ptr<message_filters::Synchronizer<ExactPolicy>> exact_sync_filter_;
-  std::mutex sync_mutex_;  // the synchronizer, its inputs' last stamps
+  std::shared_ptr<message_filters::Synchronizer<LeftPolicy>> left_sync_filter_;
+  std::mutex sync_mutex_;  // the synchronizers, their inputs' last stamps, left_ready_
+  std::vector<std::pair<sensor_msgs::ImageConstPtr, sensor_msgs::CameraInfoConstPtr>> left_ready_;
   std::array<ros::Time, 4> last_input_stamps_;
   static constexpr const char* kInputNames[4] = { "left/image_raw", "right/image_raw", "left/camera_info",
                                                   "right/camera_info" };
@@ -152,9 +185,18 @@ private:
   std::atomic<int> matcher_pid_{ 0 };
   std::atomic<uint64_t> matcher_starts_{ 0 };
   std::atomic<bool> matching_fell_back_{ false };  ///< the child could not start: matching stays here
-  sensor_msgs::CameraInfo maps_left_info_, maps_right_info_;
-  int maps_factor_ = 0;
-  RectifyMaps left_maps_, right_maps_;
+  // The left path (callback threads) and the stereo path (worker thread) share the left image's
+  // rectification: its maps, the last few rectified images, the last stamp published.
+  std::mutex left_mutex_;
+  sensor_msgs::CameraInfo left_maps_info_;
+  int left_maps_factor_ = 0;
+  RectifyMaps left_maps_;
+  std::deque<LeftRect> left_cache_;
+  ros::Time last_left_published_;
+  // The right image's maps (worker thread only).
+  sensor_msgs::CameraInfo right_maps_info_;
+  int right_maps_factor_ = 0;
+  RectifyMaps right_maps_;
 
   // Statistics for diagnostics.
   std::mutex stats_mutex_;
@@ -165,6 +207,9 @@ private:
   uint64_t synchronizer_resets_ = 0;
   std::set<std::string> noted_frame_pairs_;  // left/right camera_info frame ids logged (worker thread)
   std::atomic<uint64_t> synchronized_sets_{ 0 };
+  std::atomic<uint64_t> left_pairs_{ 0 };      // left image + camera_info pairs
+  std::atomic<uint64_t> left_published_{ 0 };  // rectified left images published
+  std::map<std::string, uint64_t> left_refused_by_reason_;  // under stats_mutex_
   uint64_t last_left_images_ = 0, last_right_images_ = 0, last_left_infos_ = 0,
            last_right_infos_ = 0, last_synchronized_sets_ = 0;
   uint64_t processed_pairs_ = 0;

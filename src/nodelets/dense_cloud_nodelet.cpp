@@ -1,5 +1,7 @@
 // softtrack/DenseCloudNodelet: a stereo pair (raw or rectified) -> organized XYZRGB point cloud in the
-// left optical frame, plus the rectified left image at the cloud's resolution. See docs/dense_cloud.md.
+// left optical frame, plus the rectified left image at the cloud's resolution, published as soon as
+// the left image and its camera_info are in (the tracker's input does not wait for the right
+// camera). See docs/dense_cloud.md.
 #include "softtrack/dense_cloud_nodelet.h"
 #include "softtrack/input_checks.h"
 
@@ -206,6 +208,13 @@ void DenseCloudNodelet::resetSynchronizer()
   using boost::placeholders::_3;
   using boost::placeholders::_4;
   last_input_stamps_.fill(ros::Time());
+  left_sync_filter_ = std::make_shared<message_filters::Synchronizer<LeftPolicy>>(LeftPolicy(sync_queue_size_));
+  left_sync_filter_->registerCallback(boost::bind(&DenseCloudNodelet::leftPairCallback, this, _1, _2));
+  left_ready_.clear();
+  {
+    std::lock_guard<std::mutex> lock(left_mutex_);  // a new timeline: its first image is not "out of order"
+    last_left_published_ = ros::Time();
+  }
   if (approximate_sync_)
   {
     approximate_sync_filter_ = std::make_shared<message_filters::Synchronizer<ApproximatePolicy>>(
@@ -230,37 +239,206 @@ template <int Input, class Message>
 void DenseCloudNodelet::onInput(const boost::shared_ptr<const Message>& msg)
 {
   ++received_[Input];
-  std::lock_guard<std::mutex> lock(sync_mutex_);
-  // roscpp numbers each message it publishes: a gap is messages lost before this callback (the
-  // subscriber's queue under overload), which nothing else would count
-  const uint32_t seq = msg->header.seq;
-  if (seq_seen_[Input] && seq > last_seq_[Input] && seq - last_seq_[Input] <= 100000u)
-    lost_before_callback_[Input] += seq - last_seq_[Input] - 1;
-  last_seq_[Input] = seq;
-  seq_seen_[Input] = true;
-  const ros::Time stamp = msg->header.stamp;
-  if (stamp < last_input_stamps_[Input])
+  std::vector<std::pair<sensor_msgs::ImageConstPtr, sensor_msgs::CameraInfoConstPtr>> left_pairs;
   {
-    // A bag played with --loop, a restarted driver or a clock reset: both synchronizers assume
-    // stamps that only grow, and would pair or hold the old messages (ExactTime keeps every
-    // unfinished set newer than the last one it sent, and can fill its queue with them).
-    const double back = (last_input_stamps_[Input] - stamp).toSec();
-    resetSynchronizer();
+    std::lock_guard<std::mutex> lock(sync_mutex_);
+    // roscpp numbers each message it publishes: a gap is messages lost before this callback (the
+    // subscriber's queue under overload), which nothing else would count
+    const uint32_t seq = msg->header.seq;
+    if (seq_seen_[Input] && seq > last_seq_[Input] && seq - last_seq_[Input] <= 100000u)
+      lost_before_callback_[Input] += seq - last_seq_[Input] - 1;
+    last_seq_[Input] = seq;
+    seq_seen_[Input] = true;
+    const ros::Time stamp = msg->header.stamp;
+    if (stamp < last_input_stamps_[Input])
     {
-      std::lock_guard<std::mutex> stats(stats_mutex_);
-      ++synchronizer_resets_;
+      // A bag played with --loop, a restarted driver or a clock reset: both synchronizers assume
+      // stamps that only grow, and would pair or hold the old messages (ExactTime keeps every
+      // unfinished set newer than the last one it sent, and can fill its queue with them).
+      const double back = (last_input_stamps_[Input] - stamp).toSec();
+      resetSynchronizer();
+      {
+        std::lock_guard<std::mutex> stats(stats_mutex_);
+        ++synchronizer_resets_;
+      }
+      std::ostringstream detail;
+      detail << "dense cloud: " << kInputNames[Input] << " stamp went back by " << back
+             << " s: synchronizer reset (its queued messages discarded)";
+      if (shouldLog("stamp went back"))
+        NODELET_WARN("%s", detail.str().c_str());
     }
-    std::ostringstream detail;
-    detail << "dense cloud: " << kInputNames[Input] << " stamp went back by " << back
-           << " s: synchronizer reset (its queued messages discarded)";
-    if (shouldLog("stamp went back"))
-      NODELET_WARN("%s", detail.str().c_str());
+    last_input_stamps_[Input] = stamp;
+    if constexpr (Input == 0)
+      left_sync_filter_->template add<0>(msg);
+    else if constexpr (Input == 2)
+      left_sync_filter_->template add<1>(msg);
+    if (approximate_sync_filter_)
+      approximate_sync_filter_->template add<Input>(msg);
+    else
+      exact_sync_filter_->template add<Input>(msg);
+    left_pairs.swap(left_ready_);
   }
-  last_input_stamps_[Input] = stamp;
-  if (approximate_sync_filter_)
-    approximate_sync_filter_->template add<Input>(msg);
+  // outside the lock: the other inputs' callbacks go on meanwhile
+  for (const auto& pair : left_pairs)
+    onLeftPair(pair.first, pair.second);
+}
+
+void DenseCloudNodelet::leftPairCallback(const sensor_msgs::ImageConstPtr& image,
+                                         const sensor_msgs::CameraInfoConstPtr& info)
+{
+  left_ready_.emplace_back(image, info);
+}
+
+DenseCloudNodelet::LeftRect* DenseCloudNodelet::leftRect(const sensor_msgs::ImageConstPtr& image,
+                                                         const sensor_msgs::CameraInfoConstPtr& info,
+                                                         int factor, Refusal& refusal)
+{
+  for (LeftRect& entry : left_cache_)
+    if (entry.factor == factor && entry.source.lock() == image)
+      return &entry;
+  ColorOrder order;
+  if (!colorOrderOf(image->encoding, order))
+  {
+    refusal = { "unsupported encoding", "left '" + image->encoding + "' (supported: mono8, bgr8, rgb8)" };
+    return nullptr;
+  }
+  if (image->width == 0 || image->height == 0)
+  {
+    refusal = { "image size mismatch", "left image is empty (" + std::to_string(image->width) + "x" +
+                                           std::to_string(image->height) + ")" };
+    return nullptr;
+  }
+  const std::string layout_problem = checkImageLayout(*image);
+  if (!layout_problem.empty())
+  {
+    refusal = { "malformed image", layout_problem };
+    return nullptr;
+  }
+  const std::string info_problem = checkCameraInfo(*info, rectified_input_, "left");
+  if (!info_problem.empty())
+  {
+    refusal = { "invalid camera_info", info_problem };
+    return nullptr;
+  }
+  image_geometry::PinholeCameraModel model;
+  try
+  {
+    model.fromCameraInfo(*info);
+  }
+  catch (const std::exception& error)
+  {
+    refusal = { "invalid camera_info", error.what() };
+    return nullptr;
+  }
+  const cv::Size full_size(image->width, image->height);
+  if (model.reducedResolution() != full_size)
+  {
+    std::ostringstream detail;
+    detail << "left image is " << full_size.width << "x" << full_size.height << " but its camera_info says "
+           << model.reducedResolution().width << "x" << model.reducedResolution().height;
+    refusal = { "image size mismatch", detail.str() };
+    return nullptr;
+  }
+  const cv::Size size = downsampledSize(full_size, factor);
+  if (size.width < 1 || size.height < 1)
+  {
+    refusal = { "image too small", "left image " + std::to_string(full_size.width) + "x" +
+                                       std::to_string(full_size.height) + " at downsampling_factor " +
+                                       std::to_string(factor) };
+    return nullptr;
+  }
+  LeftRect made;
+  try
+  {
+    cv_bridge::CvImageConstPtr cv_image = cv_bridge::toCvShare(image);  // no copy: same encoding
+    std_msgs::Header header = image->header;
+    header.frame_id = stripLeadingSlashes(header.frame_id);
+    made.msg = allocateImage(header, size, image->encoding, made.image);
+    if (rectified_input_)
+    {
+      downsampleImage(cv_image->image, factor, made.image);
+    }
+    else
+    {
+      if (left_maps_factor_ != factor || !sameCalibration(left_maps_info_, *info))
+      {
+        left_maps_ = buildRectifyMaps(model.intrinsicMatrix(), model.distortionCoeffs(), model.rotationMatrix(),
+                                      model.projectionMatrix(), full_size, factor);
+        left_maps_info_ = *info;
+        left_maps_factor_ = factor;
+      }
+      rectifyImage(cv_image->image, left_maps_, made.image);
+    }
+  }
+  catch (const cv_bridge::Exception& error)
+  {
+    refusal = { "unsupported encoding", error.what() };
+    return nullptr;
+  }
+  catch (const cv::Exception& error)
+  {
+    refusal = { "processing error", error.what() };
+    return nullptr;
+  }
+  made.source = image;
+  made.factor = factor;
+  made.projection = downsampleProjection(model.projectionMatrix(), factor);
+  // a few frames: the stereo path asks for its pair's left image a frame or so after the left path
+  left_cache_.push_back(std::move(made));
+  while (left_cache_.size() > 4)
+    left_cache_.pop_front();
+  return &left_cache_.back();
+}
+
+void DenseCloudNodelet::onLeftPair(const sensor_msgs::ImageConstPtr& image,
+                                   const sensor_msgs::CameraInfoConstPtr& info)
+{
+  ++left_pairs_;
+  const bool want_image = left_image_pub_.getNumSubscribers() > 0;
+  const bool want_info = left_info_pub_.getNumSubscribers() > 0;
+  if (!want_image && !want_info)
+    return;  // nobody waits for it: the stereo path rectifies it when it needs it
+  int factor;
+  {
+    std::lock_guard<std::mutex> lock(config_mutex_);
+    factor = downsampling_factor_;
+  }
+  Refusal refusal;
+  {
+    std::lock_guard<std::mutex> lock(left_mutex_);  // held while publishing: images leave in stamp order
+    LeftRect* left = leftRect(image, info, factor, refusal);
+    if (left != nullptr && !left->published)
+    {
+      if (image->header.stamp < last_left_published_)
+      {
+        // two callback threads finished out of order: the tracker must not see time go back
+        refusal = { "out of order", "left image stamped before the last one published" };
+      }
+      else
+      {
+        left->published = true;
+        last_left_published_ = image->header.stamp;
+        if (want_image)
+          left_image_pub_.publish(left->msg);
+        if (want_info)
+          left_info_pub_.publish(workingCameraInfo(left->msg->header, left->image.size(), left->projection));
+        ++left_published_;
+      }
+    }
+  }
+  if (refusal.reason.empty())
+    return;
+  {
+    std::lock_guard<std::mutex> lock(stats_mutex_);
+    ++left_refused_by_reason_[refusal.reason];
+  }
+  if (!shouldLog("left: " + refusal.reason))
+    return;
+  // "out of order" is the input outpacing the callbacks, not bad input: a warning
+  if (refusal.reason == "out of order")
+    NODELET_WARN("dense cloud: left image not rectified (%s): %s", refusal.reason.c_str(), refusal.detail.c_str());
   else
-    exact_sync_filter_->template add<Input>(msg);
+    NODELET_ERROR("dense cloud: left image not rectified (%s): %s", refusal.reason.c_str(), refusal.detail.c_str());
 }
 
 void DenseCloudNodelet::connectCallback()
@@ -511,11 +689,10 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     return;
   }
 
-  cv_bridge::CvImageConstPtr left_cv, right_cv;
+  cv_bridge::CvImageConstPtr right_cv;
   try
   {
-    left_cv = cv_bridge::toCvShare(left_image);  // no copy: same encoding
-    right_cv = cv_bridge::toCvShare(right_image);
+    right_cv = cv_bridge::toCvShare(right_image);  // no copy: same encoding
   }
   catch (const cv_bridge::Exception& error)
   {
@@ -525,8 +702,6 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
 
   const bool want_points = points_pub_.getNumSubscribers() > 0;
   const bool want_disparity = disparity_pub_.getNumSubscribers() > 0;
-  const bool want_image = left_image_pub_.getNumSubscribers() > 0;
-  const bool want_info = left_info_pub_.getNumSubscribers() > 0;
 
   int factor;
   MatcherSettings settings;  // the matcher itself belongs to the matching thread
@@ -551,51 +726,48 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const cv::Matx34d right_projection = downsampleProjection(model.right().projectionMatrix(), factor);
   const StereoGeometry geometry = geometryFromProjections(left_projection, right_projection);
 
-  try
+  if (want_points || want_disparity)
   {
-    // ---- rectified left (colour, published) and right (grey) at the working resolution --------
-    cv::Mat left_rect;
-    sensor_msgs::ImagePtr left_rect_msg = allocateImage(header, size, left_image->encoding, left_rect);
-    cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
-    cv::Mat right_rect(size, CV_8UC1);
-    if (rectified_input_)
+    try
     {
-      downsampleImage(left_cv->image, factor, left_rect);
-      downsampleImage(right_gray_input, factor, right_rect);
-    }
-    else
-    {
-      if (maps_factor_ != factor || !sameCalibration(maps_left_info_, *left_info) ||
-          !sameCalibration(maps_right_info_, *right_info))
+      // ---- the rectified left image (the left path made and published it, normally) and the
+      // rectified right one (grey), at the working resolution ------------------------------------
+      LeftRect left;
+      Refusal refusal;
       {
-        const auto& l = model.left();
-        const auto& r = model.right();
-        left_maps_ = buildRectifyMaps(l.intrinsicMatrix(), l.distortionCoeffs(), l.rotationMatrix(),
-                                      l.projectionMatrix(), full_size, factor);
-        right_maps_ = buildRectifyMaps(r.intrinsicMatrix(), r.distortionCoeffs(), r.rotationMatrix(),
-                                       r.projectionMatrix(), full_size, factor);
-        maps_left_info_ = *left_info;
-        maps_right_info_ = *right_info;
-        maps_factor_ = factor;
+        std::lock_guard<std::mutex> lock(left_mutex_);
+        const LeftRect* found = leftRect(left_image, left_info, factor, refusal);
+        if (found != nullptr)
+          left = *found;  // shares the image buffer
       }
-      rectifyImage(left_cv->image, left_maps_, left_rect);
-      rectifyImage(right_gray_input, right_maps_, right_rect);
-    }
+      if (!left.msg)
+      {
+        drop(refusal.reason, refusal.detail);
+        return;
+      }
+      cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
+      cv::Mat right_rect(size, CV_8UC1);
+      if (rectified_input_)
+      {
+        downsampleImage(right_gray_input, factor, right_rect);
+      }
+      else
+      {
+        if (right_maps_factor_ != factor || !sameCalibration(right_maps_info_, *right_info))
+        {
+          const auto& r = model.right();
+          right_maps_ = buildRectifyMaps(r.intrinsicMatrix(), r.distortionCoeffs(), r.rotationMatrix(),
+                                         r.projectionMatrix(), full_size, factor);
+          right_maps_info_ = *right_info;
+          right_maps_factor_ = factor;
+        }
+        rectifyImage(right_gray_input, right_maps_, right_rect);
+      }
 
-    // The rectified image goes out before matching: the tracker works on it while the matcher runs,
-    // so the active constraint's latency does not include stereo matching. The message is only
-    // read from here on (the cloud takes its colours from it).
-    if (want_image)
-      left_image_pub_.publish(left_rect_msg);
-    if (want_info)
-      left_info_pub_.publish(workingCameraInfo(header, size, left_projection));
-
-    if (want_points || want_disparity)
-    {
       std::unique_ptr<MatchJob> job(new MatchJob);
       job->header = header;
-      job->left_rect_msg = left_rect_msg;
-      job->left_rect = left_rect;
+      job->left_rect_msg = left.msg;
+      job->left_rect = left.image;
       job->right_rect = right_rect;
       job->left_order = left_order;
       job->geometry = geometry;
@@ -613,11 +785,11 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
         drop("busy", "matching is slower than the input: a newer pair replaced one not yet matched "
                      "(its rectified image was published)");
     }
-  }
-  catch (const cv::Exception& error)
-  {
-    drop("processing error", error.what());
-    return;
+    catch (const cv::Exception& error)
+    {
+      drop("processing error", error.what());
+      return;
+    }
   }
 
   if (!(want_points || want_disparity))  // nothing to match: the pair is done here
@@ -849,6 +1021,16 @@ void DenseCloudNodelet::diagnose(diagnostic_updater::DiagnosticStatusWrapper& st
   status.add("left images never paired", static_cast<uint64_t>(received_[0]) - synchronized_sets_);
   status.add("synchronizer resets (stamps went back)", synchronizer_resets_);
   status.add("synchronized sets", static_cast<uint64_t>(synchronized_sets_));
+  // the rectified left image's own path (left image + its camera_info, no right image needed)
+  status.add("left pairs", static_cast<uint64_t>(left_pairs_));
+  status.add("rectified left images", static_cast<uint64_t>(left_published_));
+  uint64_t left_refused = 0;
+  for (const auto& entry : left_refused_by_reason_)
+  {
+    left_refused += entry.second;
+    status.add("left image refused: " + entry.first, entry.second);
+  }
+  status.add("left images refused", left_refused);
   status.add("subscribed", subscribed_ ? "yes" : "no");
   const int matcher_pid = matcher_pid_;
   // the child's PID; 0 between a dead child and the next pair, which starts another

@@ -1,7 +1,7 @@
 """softtrack.ros.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
 from types import SimpleNamespace
 
-from softtrack.ros.replay import latency_rows
+from softtrack.ros.replay import latency_rows, read_into_page_cache
 
 
 def test_rows_in_arrival_order_with_the_frames_never_answered():
@@ -23,3 +23,11 @@ def test_rows_in_arrival_order_with_the_frames_never_answered():
 
 def test_no_frames_no_rows():
     assert latency_rows({"arrivals": {}, "answers": {}}) == []
+
+
+def test_a_bag_is_read_ahead_unless_it_is_larger_than_the_cache_could_keep(tmp_path):
+    bag = tmp_path / "scene.bag"
+    bag.write_bytes(b"x" * (3 << 20))
+    took = read_into_page_cache(bag, available_bytes=100 << 20)
+    assert took is not None and took >= 0.0
+    assert read_into_page_cache(bag, available_bytes=5 << 20) is None  # 3 MB > half of 5 MB

@@ -7,7 +7,8 @@ checks the cloud's depth, frame id, stamp and resolution; then publishes bad inp
 different sizes, an unsupported encoding, camera_info with zero focal length / zero baseline,
 left and right stamps far apart, a right stream that never arrives) and checks that none of them
 produce a cloud, that the nodelet still produces the plane afterwards, and that /diagnostics counts
-each kind of drop.
+each kind of drop. The rectified left image needs only the left image and its camera_info: it keeps
+coming while the right camera is silent.
 """
 import copy
 import time
@@ -208,7 +209,9 @@ class DenseCloudPlaneTest(unittest.TestCase):
         }
         expected = ["dropped: image size mismatch", "dropped: unsupported encoding", "dropped: malformed image",
                     "dropped: invalid camera_info", "dropped: not synchronized",
-                    "dropped: inputs never synchronized"]
+                    "dropped: inputs never synchronized",
+                    # the left image's own path refuses what concerns it
+                    "left image refused: unsupported encoding", "left image refused: invalid camera_info"]
         if self.exact:  # ExactTime never pairs unequal stamps: the watchdog reports them
             phases = {"stamps half a frame apart": phases["stamps half a frame apart"]}
             expected = ["dropped: inputs never synchronized"]
@@ -219,6 +222,14 @@ class DenseCloudPlaneTest(unittest.TestCase):
             bad += stamps
         stamps = self.publish_phase(2.5, publish_right=False)  # right camera silent
         self.assertEqual(len(self.clouds_with(stamps)), 0, "left images alone produced a cloud")
+        # ... but the tracker's input goes on: the rectified left image needs only the left camera
+        silent = set(s.to_nsec() for s in stamps)
+        rect_alone = [m for m in self.rect_images if m.header.stamp.to_nsec() in silent]
+        self.assertGreaterEqual(len(rect_alone), len(stamps) // 2,
+                                "%d rectified images for %d left images with the right camera silent"
+                                % (len(rect_alone), len(stamps)))
+        self.assertEqual((rect_alone[-1].width, rect_alone[-1].height), (WIDTH // 2, HEIGHT // 2))
+        self.assertEqual(rect_alone[-1].header.frame_id, FRAME_ID.lstrip("/"))
         bad += stamps
 
         good_again = self.publish_phase(1.5)
@@ -254,6 +265,10 @@ class DenseCloudPlaneTest(unittest.TestCase):
             self.assertGreaterEqual(int(d.get(key, 0)), 1, "%s not counted: %s" % (key, d))
         if not self.exact:  # zero focal length, zero baseline, unequal focal lengths
             self.assertGreaterEqual(int(d["dropped: invalid camera_info"]), 3)
+        self.assertGreaterEqual(int(d["rectified left images"]), len(self.rect_images) - 2)  # (in flight)
+        # images leave in stamp order, whichever callback thread finished first
+        rect_stamps = [m.header.stamp.to_nsec() for m in self.rect_images]
+        self.assertEqual(rect_stamps, sorted(rect_stamps), "rectified images out of stamp order")
 
         # Lazy again: once the last output subscriber leaves, the nodelet unsubscribes its inputs.
         for subscriber in self.outputs:

@@ -17,7 +17,9 @@ a raw left image's arrival to its ActiveConstraint (wall clock, median and p99) 
 constraint messages against input frames, and writes ``latency.jsonl`` in OUT: one line per input
 frame in arrival order (``stamp_ns``, ``arrival_s`` from the first frame, ``rectified_ms`` and
 ``latency_ms`` from its arrival, or null when there was none, ``phase``, ``tracker_ms``), to see
-where in the bag a run's slowest frames were.
+where in the bag a run's slowest frames were.  Before it starts anything, ``bench`` reads the bag
+once into the page cache (when it fits in half the available memory), so that the disk is not part
+of what it measures.
 """
 
 from __future__ import annotations
@@ -91,6 +93,37 @@ class Processes:
                     p.wait(5)
 
 
+def available_memory_bytes() -> int:
+    """MemAvailable of /proc/meminfo (0 where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def read_into_page_cache(path: Path, available_bytes=None, max_share: float = 0.5):
+    """Reads ``path`` once so that its pages are in the page cache; returns the seconds it took,
+    or None (nothing read) when the file is larger than ``max_share`` of the available memory
+    (``available_bytes``, default MemAvailable): the cache could not keep it anyway.
+
+    A bag read from disk while it plays costs the machine the benchmark measures CPU time (page
+    cache fills, block interrupts) on the side of the camera, not of the pipeline: on 14 Dec 2026,
+    with the caches dropped first, one run's p99 was 66.9 ms against 28.5-30.3 ms warm."""
+    size = path.stat().st_size
+    available = available_memory_bytes() if available_bytes is None else available_bytes
+    if size > max_share * available:
+        return None
+    t0 = time.perf_counter()
+    with open(path, "rb", buffering=0) as f:
+        buf = bytearray(8 << 20)
+        while f.readinto(buf):
+            pass
+    return time.perf_counter() - t0
+
+
 def screenshot_is_not_blank(path: Path) -> bool:
     import cv2
 
@@ -112,6 +145,13 @@ def run(args) -> int:
     os.environ["ROS_MASTER_URI"] = env["ROS_MASTER_URI"]
     procs = Processes()
     want_rviz = args.command == "demo"
+    if not want_rviz:
+        bag = scene / "scene.bag"
+        took = read_into_page_cache(bag)
+        log(f"{bag.name} ({bag.stat().st_size / 1e9:.2f} GB) read into the page cache in {took:.1f} s, so "
+            "that playing it does not read the disk" if took is not None else
+            f"{bag.name} is larger than half the available memory: not read ahead, so the disk reads of "
+            "its playback are part of what is measured")
     reference_before = None if want_rviz else host_reference_ms()  # before anything is started
     try:
         if want_rviz and not env.get("DISPLAY"):

@@ -52,7 +52,6 @@ LEFT_IMAGE = "/jhu_daVinci/left/image_raw"
 RIGHT_IMAGE = "/jhu_daVinci/right/image_raw"
 LEFT_INFO = "/jhu_daVinci/left/camera_info"
 RIGHT_INFO = "/jhu_daVinci/right/camera_info"
-RECT_INFO = "/jhu_daVinci/left/camera_info_rect"
 CONSTRAINT = "/softtrack/constraint"
 TRACKER_NODE = "/softtrack"
 #: ERROR messages that are the expected, counted consequence of overload or of an injected fault
@@ -61,7 +60,8 @@ EXPECTED_ERRORS = {
     # lose an image now and then, and ApproximateTime pairs its partner with a neighbour's; the
     # nodelet refuses that pair, logs and counts it
     "overload": ("pair dropped (busy)", "pair dropped (not synchronized)"),
-    "bad_pair": ("pair dropped (image size mismatch)",),
+    # the left image of a bad pair is refused by the left image's own path too
+    "bad_pair": ("pair dropped (image size mismatch)", "left image not rectified (image size mismatch)"),
 }
 
 
@@ -214,7 +214,6 @@ class Record:
     #: messages, so a gap is a constraint lost on its way here (its publisher queue overflowed)
     constraint_seqs: List[int] = field(default_factory=list)
     pauses: List[tuple] = field(default_factory=list)  # (start, end) of injected input pauses
-    rect_stamps: set = field(default_factory=set)  # stamps that left the dense cloud rectified
     diag: Dict[str, dict] = field(default_factory=dict)  # status name -> {key: value}, latest
     diag_time: Dict[str, float] = field(default_factory=dict)
     errors: List[tuple] = field(default_factory=list)  # (t, node, msg)
@@ -239,7 +238,6 @@ class Soak:
         import rospy
         from diagnostic_msgs.msg import DiagnosticArray
         from rosgraph_msgs.msg import Log
-        from sensor_msgs.msg import CameraInfo
 
         from softtrack.msg import ActiveConstraint
 
@@ -258,10 +256,6 @@ class Soak:
                     k = self.full_width / float(m.image_width or self.full_width)
                     self.rec.polygons[s] = np.array([(p.x * k, p.y * k) for p in m.polygon], np.float32)
 
-        def on_rect(m):
-            with self.lock:
-                self.rec.rect_stamps.add(m.header.stamp.to_nsec())
-
         def on_diag(m):
             now = time.perf_counter()
             with self.lock:
@@ -275,7 +269,6 @@ class Soak:
                     self.rec.errors.append((time.perf_counter(), m.name, m.msg))
 
         rospy.Subscriber(CONSTRAINT, ActiveConstraint, on_constraint, queue_size=500, tcp_nodelay=True)
-        rospy.Subscriber(RECT_INFO, CameraInfo, on_rect, queue_size=500, tcp_nodelay=True)
         rospy.Subscriber("/diagnostics", DiagnosticArray, on_diag, queue_size=50)
         # /rosout itself (every node publishes there): rostest runs no rosout node, so no /rosout_agg
         rospy.Subscriber("/rosout", Log, on_log, queue_size=500)
@@ -376,7 +369,6 @@ class Soak:
             self.rec.answers.clear()
             self.rec.answer_order.clear()
             self.rec.polygons.clear()
-            self.rec.rect_stamps.clear()
             self.rec.errors.clear()
             self.rec.lost_times.clear()
             self.rec.constraint_seqs.clear()
@@ -503,7 +495,6 @@ class Soak:
             polygons = dict(rec.polygons)
             scene_frame = list(rec.scene_frame)
             answer_order = list(rec.answer_order)
-            rect = set(rec.rect_stamps)
             errors = list(rec.errors)
             samples = list(rec.samples)
             lost_times, pauses = list(rec.lost_times), list(rec.pauses)
@@ -604,7 +595,9 @@ class Soak:
                "dense_dropped": count(dc1, "dropped pairs") - count(dc0, "dropped pairs"),
                "dense_dropped_by_reason": {k[len("dropped: "):]: count(dc1, k) - count(dc0, k)
                                            for k in (dc1 or {}) if k.startswith("dropped: ")},
-               "rectified_out": sum(1 for s in stamps if s in rect),
+               # the nodelet's count, not a subscriber's: at the input's rate the publisher's queue
+               # of one may skip a message for a slow subscriber (the tracker counts its gaps)
+               "rectified_out": count(dc1, "rectified left images") - count(dc0, "rectified left images"),
                "tracker_received": count(tr1, "received") - count(tr0, "received"),
                "tracker_dropped": count(tr1, "dropped") - count(tr0, "dropped"),
                "tracker_lost_in_transport": (count(tr1, "dropped_in_transport")
@@ -614,18 +607,22 @@ class Soak:
                    - count(dc0, f"lost before the callback: {side} images") for side in ("left", "right")),
                "dense_never_paired": (count(dc1, "left images never paired")
                                       - count(dc0, "left images never paired")),
+               # the rectified image's own path: the left image with its camera_info, no right image
+               "dense_left_pairs": count(dc1, "left pairs") - count(dc0, "left pairs"),
+               "dense_left_refused": count(dc1, "left images refused") - count(dc0, "left images refused"),
                "tracker_bad": (count(tr1, "bad_image") + count(tr1, "size_change")
                                - count(tr0, "bad_image") - count(tr0, "size_change")),
                # (a restarted node numbers from 0 again: no gap there)
                "constraints_lost_in_transport": sum(max(0, b - a - 1) for a, b in zip(seqs, seqs[1:]))}
         a = acc
         lost_in = {  # frames lost at each stage, and how many of them that stage counted
-            # a pair is lost when either image is: the dense cloud's subscriber queues (queue_size)
-            "dense cloud subscribers (published, not received)":
-                a["published"] - min(a["dense_received_left"], a["dense_received_right"]),
-            "synchronizer (received, never synchronized)":
-                min(a["dense_received_left"], a["dense_received_right"]) - a["dense_synchronized"],
-            "dense cloud (synchronized, no rectified image)": a["dense_synchronized"] - a["rectified_out"],
+            # the tracker's input is the rectified left image, made from the left image and its
+            # camera_info alone: a frame is lost in the dense cloud's left subscriber queue
+            # (queue_size), in the left image's pairing with its camera_info, or refused
+            "dense cloud subscribers (published, not received)": a["published"] - a["dense_received_left"],
+            "left pairing (received, no camera_info of its stamp)":
+                a["dense_received_left"] - a["dense_left_pairs"],
+            "dense cloud (paired, no rectified image)": a["dense_left_pairs"] - a["rectified_out"],
             "tracker subscriber (rectified, never reached the tracker's mailbox)":
                 a["rectified_out"] - a["tracker_received"] - a["tracker_dropped"],
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
@@ -633,10 +630,11 @@ class Soak:
         }
         counted = {  # by the nodes' own counters (header.seq gaps, the synchronizer's leftovers)
             "dense cloud subscribers (published, not received)": a["dense_lost_before_callback"],
-            "synchronizer (received, never synchronized)": a["dense_never_paired"],
-            # the dense cloud's drop count also holds pairs whose rectified image was published but
-            # whose matching was replaced ("busy" in the second stage): a bound, not an equality
-            "dense cloud (synchronized, no rectified image)": a["dense_dropped"],
+            # ExactTime drops an image whose camera_info never comes, uncounted: the difference is
+            # the count, as for the stereo synchronizer's "left images never paired"
+            "left pairing (received, no camera_info of its stamp)":
+                a["dense_received_left"] - a["dense_left_pairs"],
+            "dense cloud (paired, no rectified image)": a["dense_left_refused"],
             "tracker subscriber (rectified, never reached the tracker's mailbox)": a["tracker_lost_in_transport"],
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
             "tracker (processed, no constraint)": a["tracker_bad"] + a["constraints_lost_in_transport"],
@@ -786,8 +784,9 @@ def print_summary(s: dict, fails: List[str]) -> None:
     if tot0:
         print(f"  {'all nodes':34s} {tot0:8.1f} -> {tot1:8.1f} MB ({100 * (tot1 / tot0 - 1):+.2f} %)")
     print(f"frames: published {acc['published']}, answered {acc['answered']}; dense cloud: received "
-          f"{acc['dense_received_left']} left, {acc['dense_received_right']} right, synchronized {acc['dense_synchronized']}, rectified out "
-          f"{acc['rectified_out']}, dropped {acc['dense_dropped']} {acc['dense_dropped_by_reason']}; tracker: "
+          f"{acc['dense_received_left']} left, {acc['dense_received_right']} right, synchronized {acc['dense_synchronized']}, left pairs "
+          f"{acc['dense_left_pairs']}, rectified out {acc['rectified_out']} (left refused "
+          f"{acc['dense_left_refused']}), pairs dropped {acc['dense_dropped']} {acc['dense_dropped_by_reason']}; tracker: "
           f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']}, bad {acc['tracker_bad']}, "
           f"constraints lost on the way here (header.seq gaps) {acc.get('constraints_lost_in_transport', 0)}")
     for stage, k in acc["lost_by_stage"].items():
