@@ -88,6 +88,9 @@ private:
   /// left_mutex_; the pointer is valid until the lock is released.
   LeftRect* leftRect(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::CameraInfoConstPtr& info,
                      int factor, Refusal& refusal);
+  /// Publishes `left` (image and/or camera_info) unless it was already; false, not published, when
+  /// it is older than the last one out. Caller holds left_mutex_.
+  bool publishLeft(LeftRect& left, bool want_image, bool want_info);
   void stereoCallback(const sensor_msgs::ImageConstPtr& left_image,
                       const sensor_msgs::ImageConstPtr& right_image,
                       const sensor_msgs::CameraInfoConstPtr& left_info,
@@ -211,7 +214,7 @@ private:
   std::atomic<uint64_t> left_published_{ 0 };  // rectified left images published
   std::map<std::string, uint64_t> left_refused_by_reason_;  // under stats_mutex_
   uint64_t last_left_images_ = 0, last_right_images_ = 0, last_left_infos_ = 0,
-           last_right_infos_ = 0, last_synchronized_sets_ = 0;
+           last_right_infos_ = 0, last_synchronized_sets_ = 0, last_left_pairs_ = 0;
   uint64_t processed_pairs_ = 0;
   std::map<std::string, uint64_t> drops_by_reason_;
   std::string last_drop_;

@@ -390,6 +390,22 @@ DenseCloudNodelet::LeftRect* DenseCloudNodelet::leftRect(const sensor_msgs::Imag
   return &left_cache_.back();
 }
 
+bool DenseCloudNodelet::publishLeft(LeftRect& left, bool want_image, bool want_info)
+{
+  if (left.published)
+    return true;
+  if (left.msg->header.stamp < last_left_published_)
+    return false;
+  left.published = true;
+  last_left_published_ = left.msg->header.stamp;
+  if (want_image)
+    left_image_pub_.publish(left.msg);
+  if (want_info)
+    left_info_pub_.publish(workingCameraInfo(left.msg->header, left.image.size(), left.projection));
+  ++left_published_;
+  return true;
+}
+
 void DenseCloudNodelet::onLeftPair(const sensor_msgs::ImageConstPtr& image,
                                    const sensor_msgs::CameraInfoConstPtr& info)
 {
@@ -407,23 +423,10 @@ void DenseCloudNodelet::onLeftPair(const sensor_msgs::ImageConstPtr& image,
   {
     std::lock_guard<std::mutex> lock(left_mutex_);  // held while publishing: images leave in stamp order
     LeftRect* left = leftRect(image, info, factor, refusal);
-    if (left != nullptr && !left->published)
+    if (left != nullptr && !publishLeft(*left, want_image, want_info))
     {
-      if (image->header.stamp < last_left_published_)
-      {
-        // two callback threads finished out of order: the tracker must not see time go back
-        refusal = { "out of order", "left image stamped before the last one published" };
-      }
-      else
-      {
-        left->published = true;
-        last_left_published_ = image->header.stamp;
-        if (want_image)
-          left_image_pub_.publish(left->msg);
-        if (want_info)
-          left_info_pub_.publish(workingCameraInfo(left->msg->header, left->image.size(), left->projection));
-        ++left_published_;
-      }
+      // two callback threads finished out of order: the tracker must not see time go back
+      refusal = { "out of order", "left image stamped before the last one published" };
     }
   }
   if (refusal.reason.empty())
@@ -726,7 +729,9 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
   const cv::Matx34d right_projection = downsampleProjection(model.right().projectionMatrix(), factor);
   const StereoGeometry geometry = geometryFromProjections(left_projection, right_projection);
 
-  if (want_points || want_disparity)
+  const bool want_image = left_image_pub_.getNumSubscribers() > 0;
+  const bool want_info = left_info_pub_.getNumSubscribers() > 0;
+  if (want_points || want_disparity || want_image || want_info)
   {
     try
     {
@@ -736,13 +741,28 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
       Refusal refusal;
       {
         std::lock_guard<std::mutex> lock(left_mutex_);
-        const LeftRect* found = leftRect(left_image, left_info, factor, refusal);
+        LeftRect* found = leftRect(left_image, left_info, factor, refusal);
         if (found != nullptr)
+        {
+          // Published here when the left path has not: its camera_info is not stamped exactly as
+          // the image (the set's approximate synchronization still paired them), or its callback
+          // is late. Older than the last one out: the left path was first with a newer one.
+          if (want_image || want_info)
+            publishLeft(*found, want_image, want_info);
           left = *found;  // shares the image buffer
+        }
       }
       if (!left.msg)
       {
         drop(refusal.reason, refusal.detail);
+        return;
+      }
+      if (!(want_points || want_disparity))
+      {
+        std::lock_guard<std::mutex> lock(stats_mutex_);  // nothing to match: the pair is done here
+        ++processed_pairs_;
+        processing_ms_sum_ +=
+            std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
         return;
       }
       cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
@@ -792,13 +812,12 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     }
   }
 
-  if (!(want_points || want_disparity))  // nothing to match: the pair is done here
+  else
   {
-    const double ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
-    std::lock_guard<std::mutex> lock(stats_mutex_);
+    std::lock_guard<std::mutex> lock(stats_mutex_);  // nobody listens: the pair is done here
     ++processed_pairs_;
-    processing_ms_sum_ += ms;
+    processing_ms_sum_ +=
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
   }
 }
 
@@ -975,11 +994,18 @@ void DenseCloudNodelet::checkSynchronization(const ros::WallTimerEvent&)
   const uint64_t new_left = left - last_left_images_, new_right = right - last_right_images_;
   const uint64_t new_left_info = left_info - last_left_infos_, new_right_info = right_info - last_right_infos_;
   const uint64_t new_sets = sets - last_synchronized_sets_;
+  const uint64_t left_pairs = left_pairs_, new_left_pairs = left_pairs - last_left_pairs_;
+  last_left_pairs_ = left_pairs;
   last_left_images_ = left;
   last_right_images_ = right;
   last_left_infos_ = left_info;
   last_right_infos_ = right_info;
   last_synchronized_sets_ = sets;
+  if (new_left > 0 && new_left_info > 0 && new_left_pairs == 0 && shouldLog("left never paired"))
+    NODELET_WARN("dense cloud: no left image had a camera_info of its own stamp in the last %.1f s (received "
+                 "%lu left images, %lu left camera_info): the rectified left image waits for the stereo "
+                 "pair, i.e. for the right camera",
+                 sync_check_period_, static_cast<unsigned long>(new_left), static_cast<unsigned long>(new_left_info));
   const uint64_t arrived = std::max(new_left, new_right);
   if (arrived > 0 && new_sets == 0)
   {

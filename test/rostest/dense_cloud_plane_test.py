@@ -123,7 +123,8 @@ class DenseCloudPlaneTest(unittest.TestCase):
                 self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def publish_phase(self, seconds, left=None, right=None, left_info=None, right_info=None,
-                      right_offset=0.0, encoding="bgr8", publish_right=True, truncate_right=False):
+                      right_offset=0.0, encoding="bgr8", publish_right=True, truncate_right=False,
+                      left_info_offset=0.0):
         """Publish pairs at RATE_HZ for `seconds`; returns the left stamps used."""
         left = self.left if left is None else left
         right = self.right if right is None else right
@@ -141,7 +142,7 @@ class DenseCloudPlaneTest(unittest.TestCase):
             right_stamp = stamp + rospy.Duration.from_sec(right_offset)
             li = copy.deepcopy(left_info or camera_info(stamp, right=False))
             ri = copy.deepcopy(right_info or camera_info(right_stamp, right=True))
-            li.header.stamp, ri.header.stamp = stamp, right_stamp
+            li.header.stamp, ri.header.stamp = stamp + rospy.Duration.from_sec(left_info_offset), right_stamp
             self.pub["left_info"].publish(li)
             self.pub["right_info"].publish(ri)
             self.pub["left"].publish(image_msg(left, stamp, encoding))
@@ -191,6 +192,17 @@ class DenseCloudPlaneTest(unittest.TestCase):
         self.assertAlmostEqual(float(np.median(values[values >= d.min_disparity])), DISPARITY_PX / 2.0,
                                delta=0.1)
         self.assertAlmostEqual(d.f * d.T / (DISPARITY_PX / 2.0), PLANE_DEPTH_M, places=6)
+
+        if not self.exact:
+            # A driver that stamps camera_info a little apart from its image: the left image's own
+            # path (ExactTime) never pairs them, the stereo set does, and publishes the image itself.
+            late_info = self.publish_phase(1.5, left_info_offset=0.002)
+            self.assertTrue(self.clouds_with(late_info), "no cloud with the left camera_info 2 ms late")
+            wanted = set(s.to_nsec() for s in late_info)
+            late_rect = [m for m in self.rect_images if m.header.stamp.to_nsec() in wanted]
+            self.assertGreaterEqual(len(late_rect), len(late_info) // 2,
+                                    "%d rectified images for %d frames with the left camera_info 2 ms late"
+                                    % (len(late_rect), len(late_info)))
 
         narrow = np.ascontiguousarray(self.right[:, :WIDTH - 16])
         gray16 = np.zeros((HEIGHT, WIDTH), np.uint16)
