@@ -757,53 +757,48 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
         drop(refusal.reason, refusal.detail);
         return;
       }
-      if (!(want_points || want_disparity))
+      if (want_points || want_disparity)
       {
-        std::lock_guard<std::mutex> lock(stats_mutex_);  // nothing to match: the pair is done here
-        ++processed_pairs_;
-        processing_ms_sum_ +=
-            std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
-        return;
-      }
-      cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
-      cv::Mat right_rect(size, CV_8UC1);
-      if (rectified_input_)
-      {
-        downsampleImage(right_gray_input, factor, right_rect);
-      }
-      else
-      {
-        if (right_maps_factor_ != factor || !sameCalibration(right_maps_info_, *right_info))
+        cv::Mat right_gray_input = toGray(right_cv->image, right_order);  // 1 channel to remap
+        cv::Mat right_rect(size, CV_8UC1);
+        if (rectified_input_)
         {
-          const auto& r = model.right();
-          right_maps_ = buildRectifyMaps(r.intrinsicMatrix(), r.distortionCoeffs(), r.rotationMatrix(),
-                                         r.projectionMatrix(), full_size, factor);
-          right_maps_info_ = *right_info;
-          right_maps_factor_ = factor;
+          downsampleImage(right_gray_input, factor, right_rect);
         }
-        rectifyImage(right_gray_input, right_maps_, right_rect);
-      }
+        else
+        {
+          if (right_maps_factor_ != factor || !sameCalibration(right_maps_info_, *right_info))
+          {
+            const auto& r = model.right();
+            right_maps_ = buildRectifyMaps(r.intrinsicMatrix(), r.distortionCoeffs(), r.rotationMatrix(),
+                                           r.projectionMatrix(), full_size, factor);
+            right_maps_info_ = *right_info;
+            right_maps_factor_ = factor;
+          }
+          rectifyImage(right_gray_input, right_maps_, right_rect);
+        }
 
-      std::unique_ptr<MatchJob> job(new MatchJob);
-      job->header = header;
-      job->left_rect_msg = left.msg;
-      job->left_rect = left.image;
-      job->right_rect = right_rect;
-      job->left_order = left_order;
-      job->geometry = geometry;
-      job->want_points = want_points;
-      job->want_disparity = want_disparity;
-      job->start = start;
-      bool replaced = false;
-      {
-        std::lock_guard<std::mutex> lock(match_mutex_);
-        replaced = static_cast<bool>(match_pending_);
-        match_pending_ = std::move(job);
+        std::unique_ptr<MatchJob> job(new MatchJob);
+        job->header = header;
+        job->left_rect_msg = left.msg;
+        job->left_rect = left.image;
+        job->right_rect = right_rect;
+        job->left_order = left_order;
+        job->geometry = geometry;
+        job->want_points = want_points;
+        job->want_disparity = want_disparity;
+        job->start = start;
+        bool replaced = false;
+        {
+          std::lock_guard<std::mutex> lock(match_mutex_);
+          replaced = static_cast<bool>(match_pending_);
+          match_pending_ = std::move(job);
+        }
+        match_ready_.notify_one();
+        if (replaced)
+          drop("busy", "matching is slower than the input: a newer pair replaced one not yet matched "
+                       "(its rectified image was published)");
       }
-      match_ready_.notify_one();
-      if (replaced)
-        drop("busy", "matching is slower than the input: a newer pair replaced one not yet matched "
-                     "(its rectified image was published)");
     }
     catch (const cv::Exception& error)
     {
@@ -812,12 +807,13 @@ void DenseCloudNodelet::processPair(const sensor_msgs::ImageConstPtr& left_image
     }
   }
 
-  else
+  if (!(want_points || want_disparity))  // nothing to match: the pair is done here
   {
-    std::lock_guard<std::mutex> lock(stats_mutex_);  // nobody listens: the pair is done here
-    ++processed_pairs_;
-    processing_ms_sum_ +=
+    const double ms =
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+    std::lock_guard<std::mutex> lock(stats_mutex_);
+    ++processed_pairs_;
+    processing_ms_sum_ += ms;
   }
 }
 
