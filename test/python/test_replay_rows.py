@@ -1,7 +1,7 @@
 """softtrack.ros.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
 from types import SimpleNamespace
 
-from softtrack.ros.replay import latency_rows, read_into_page_cache
+from softtrack.ros.replay import latency_rows, read_into_page_cache, right_camera_lag_ms
 
 
 def test_rows_in_arrival_order_with_the_frames_never_answered():
@@ -31,3 +31,11 @@ def test_a_bag_is_read_ahead_unless_it_is_larger_than_the_cache_could_keep(tmp_p
     took = read_into_page_cache(bag, available_bytes=100 << 20)
     assert took is not None and took >= 0.0
     assert read_into_page_cache(bag, available_bytes=5 << 20) is None  # 3 MB > half of 5 MB
+
+
+def test_right_camera_lag_pairs_each_left_frame_with_the_nearest_right_stamp():
+    ms = 1_000_000
+    left = {0: 1.000, 40 * ms: 1.040, 80 * ms: 1.080}
+    right = {4 * ms: 1.003, 44 * ms: 1.046, 200 * ms: 1.2}  # the right camera stamped 4 ms later
+    assert [round(v, 6) for v in right_camera_lag_ms(left, right)] == [3.0, 6.0]  # frame 80: none near
+    assert right_camera_lag_ms(left, {}) == []

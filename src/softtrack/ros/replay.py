@@ -205,6 +205,24 @@ def latency_rows(figures) -> list:
     return rows
 
 
+def right_camera_lag_ms(left_arrivals: dict, right_arrivals: dict, max_apart_ns: int = 20_000_000) -> list:
+    """For each left camera_info (stamp ns -> arrival s), how much later (ms) the right camera's
+    camera_info of the same frame arrived: the one whose stamp is nearest, within ``max_apart_ns``
+    (the dVRK, and softtrack's simulator bags, stamp the two cameras apart). Frames with no such
+    right message are left out."""
+    right = np.array(sorted(right_arrivals), dtype=np.int64)
+    lags = []
+    if len(right) == 0:
+        return lags
+    for stamp, t_left in sorted(left_arrivals.items()):
+        i = int(np.searchsorted(right, stamp))
+        near = [j for j in (i - 1, i) if 0 <= j < len(right)]
+        j = min(near, key=lambda k: abs(int(right[k]) - stamp))
+        if abs(int(right[j]) - stamp) <= max_apart_ns:
+            lags.append((right_arrivals[int(right[j])] - t_left) * 1000.0)
+    return lags
+
+
 def record(out: Path, gt, env, want_rviz: bool, args):
     """Listens until the bag is over; returns per-stamp arrival times and constraints."""
     import rospy
@@ -250,6 +268,13 @@ def record(out: Path, gt, env, want_rviz: bool, args):
         with lock:
             rectified[m.header.stamp.to_nsec()] = time.perf_counter()
 
+    right = {}
+
+    def on_right(m):  # how much later the right camera's frame comes: what the tracker no longer waits for
+        with lock:
+            right[m.header.stamp.to_nsec()] = time.perf_counter()
+
+    rospy.Subscriber("/jhu_daVinci/right/camera_info", CameraInfo, on_right, queue_size=50, tcp_nodelay=True)
     rospy.Subscriber("/jhu_daVinci/left/camera_info_rect", CameraInfo, on_rectified, queue_size=50,
                      tcp_nodelay=True)
     rospy.Subscriber("/softtrack/constraint", ActiveConstraint, on_constraint, queue_size=200,
@@ -287,7 +312,8 @@ def record(out: Path, gt, env, want_rviz: bool, args):
     rospy.signal_shutdown("replay over")
     with lock:
         return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
-                "screenshot": shot_taken, "diagnostics": dict(diagnostics), "rectified": dict(rectified)}
+                "screenshot": shot_taken, "diagnostics": dict(diagnostics), "rectified": dict(rectified),
+                "right": dict(right)}
 
 
 def score(out: Path, scene: Path, figures) -> int:
@@ -349,6 +375,10 @@ def print_latency(figures) -> None:
               f"{np.median(a[:, 0]):.1f} / p99 {np.percentile(a[:, 0], 99):.1f} ms; rectified image -> "
               f"ActiveConstraint (tracker node): median {np.median(a[:, 1]):.1f} / p99 "
               f"{np.percentile(a[:, 1], 99):.1f} ms")
+    lag = right_camera_lag_ms(figures["arrivals"], figures.get("right", {}))
+    if lag:
+        print(f"  right camera_info after the left one (the rectified left image does not wait for it): "
+              f"median {np.median(lag):.1f} / p99 {np.percentile(lag, 99):.1f} ms over {len(lag)} frames")
     for name, values in sorted(figures.get("diagnostics", {}).items()):
         if "dense" in name or "tracker" in name:
             keep = {k: v for k, v in values.items() if k in (
