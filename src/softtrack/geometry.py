@@ -83,9 +83,13 @@ def validate_polygon(points, frame_size: Tuple[int, int], max_vertices: int = 10
     """Checks that ``points`` can be an active constraint on a frame of ``(width, height)``.
 
     Returns the polygon as an ``(N, 2)`` array; raises :class:`PolygonError` naming the problem:
-    fewer than 3 vertices, too many, non-finite coordinates, zero area, self-intersection, or a
-    vertex outside the frame.  Consecutive duplicate vertices (a double click) are dropped first.
+    fewer than 3 vertices, too many, non-finite coordinates, a vertex outside the frame,
+    self-intersection or zero area.  Consecutive duplicate vertices (a double click) are dropped
+    first.  Cheap checks come before expensive ones: too many vertices (counted as given, before
+    any conversion: a million of them are refused at once) first, self-intersection (O(N^2)) last.
     """
+    if not isinstance(points, (str, bytes)) and hasattr(points, "__len__") and len(points) > max_vertices:
+        raise PolygonError(f"polygon has {len(points)} vertices; at most {max_vertices} are accepted")
     poly = as_polygon(points)
     if not np.all(np.isfinite(poly)):
         raise PolygonError("polygon has non-finite coordinates")
@@ -102,7 +106,9 @@ def validate_polygon(points, frame_size: Tuple[int, int], max_vertices: int = 10
         raise PolygonError(
             f"polygon vertex ({x:g}, {y:g}) lies outside the {width}x{height} frame")
     if polygon_area(poly) < 1.0:
-        raise PolygonError("polygon has zero area")
+        # a bow-tie's two halves cancel in the signed area: name the crossing, not the symptom
+        raise PolygonError("polygon is self-intersecting" if is_self_intersecting(poly)
+                           else "polygon has zero area")
     if is_self_intersecting(poly):
         raise PolygonError("polygon is self-intersecting")
     return poly

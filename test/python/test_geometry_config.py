@@ -84,3 +84,27 @@ def test_config_from_ros_style_mapping():
         TrackerConfig(scale=3.0)
     with pytest.raises(ValueError, match="scene_lk_window must be odd"):
         TrackerConfig(scene_lk_window=10)
+
+
+def test_a_bow_tie_is_refused_as_self_intersecting_not_zero_area():
+    # its two triangles cancel in the signed area (0), which used to be the reason given
+    with pytest.raises(geometry.PolygonError, match="self-intersecting"):
+        geometry.validate_polygon([[100, 100], [200, 200], [200, 100], [100, 200]], (640, 360))
+
+
+class _MillionVertices:
+    """A million vertices that must not be looked at: reading any of them fails the test."""
+
+    def __len__(self):
+        return 1_000_000
+
+    def __getitem__(self, index):
+        raise AssertionError("a vertex was read before the length was checked")
+
+    def __iter__(self):
+        raise AssertionError("the vertices were read before the length was checked")
+
+
+def test_too_many_vertices_are_refused_before_any_vertex_is_read():
+    with pytest.raises(geometry.PolygonError, match="1000000 vertices; at most 256"):
+        geometry.validate_polygon(_MillionVertices(), (640, 360), max_vertices=256)
