@@ -8,7 +8,7 @@ tracks the same left frames from the same ``polygon.json``:
 * ``lk``, ``csrt``: the baselines of :mod:`.baselines` (``softtrack baseline ...``).
 
 Each step runs as its own process (``python -m softtrack ...``), one after another (the machine
-has 2 cores; the tracker uses them itself).  Each run is scored with :func:`.cli.run_evaluation`
+has 2 cores; the tracker uses them itself).  Each run is scored with :func:`.run.run_evaluation`
 (report in ``DIR/<scenario>/<method>/report``).  The summary follows the thesis's table 37, and
 the issue's targets are checked for the realtime mode under the strict rule.
 """
@@ -368,7 +368,7 @@ def full_length_estimate(step_seconds: Dict[str, float], frames: int, scenarios)
 def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, methods: str,
               markdown_path: Optional[str]) -> int:
     """The whole benchmark; returns 0 when every step ran, 1 when some failed (summary anyway)."""
-    from .cli import run_evaluation
+    from .run import run_evaluation
 
     scenario_list = [s.strip() for s in scenarios.split(",") if s.strip()]
     method_list = [m.strip() for m in methods.split(",") if m.strip()]

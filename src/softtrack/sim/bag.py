@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import StereoRig
+from .camera import IMAGE_FRAME_IDS, RIGHT_STAMP_OFFSET_S, TF_CHILD, TF_PARENT, StereoRig
 
 LEFT_IMAGE = "/jhu_daVinci/left/image_raw"
 RIGHT_IMAGE = "/jhu_daVinci/right/image_raw"
@@ -23,7 +23,6 @@ class BagWriter:
     def __init__(self, path: str, rig: StereoRig):
         import rosbag
 
-        from .output import IMAGE_FRAME_IDS
         self.rig = rig
         self.bag = rosbag.Bag(path, "w")
         self.frame_ids = IMAGE_FRAME_IDS
@@ -36,7 +35,6 @@ class BagWriter:
         from std_msgs.msg import String
         from tf2_msgs.msg import TFMessage
 
-        from .output import RIGHT_STAMP_OFFSET_S, TF_CHILD, TF_PARENT
         t_left = rospy.Time.from_sec(START_S + r.time_s)
         t_right = rospy.Time.from_sec(START_S + r.time_s + RIGHT_STAMP_OFFSET_S)
         for k, (img, stamp, topic, info_topic) in enumerate(

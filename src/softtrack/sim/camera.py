@@ -6,6 +6,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: camera names of the calibration files
+CAMERA_NAMES = ("jhu_daVinci_left", "jhu_daVinci_right")
+# Image frame ids as a dVRK gscam launch might set them (leading slash: consumers must strip it);
+# the tool-tip transform's parent is the same frame without the slash.
+IMAGE_FRAME_IDS = ("/jhu_daVinci_left", "/jhu_daVinci_right")
+TF_PARENT = "jhu_daVinci_left"
+TF_CHILD = "psm1_tool_tip"
+RIGHT_STAMP_OFFSET_S = 0.004  # the dVRK stamps its two cameras separately, a few ms apart
+
 
 @dataclass(frozen=True)
 class StereoRig:

@@ -23,17 +23,11 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .camera import StereoRig
+# The dVRK's names and stamping live with the rig (camera.py), which bag.py reads too.
+from .camera import CAMERA_NAMES, IMAGE_FRAME_IDS, StereoRig
 from .scene import FPS, FrameResult, Scene
 
 DEPTH_UNIT_MM = 0.01
-CAMERA_NAMES = ("jhu_daVinci_left", "jhu_daVinci_right")
-# Image frame ids as a dVRK gscam launch might set them (leading slash: consumers must strip it);
-# the tool-tip transform's parent is the same frame without the slash.
-IMAGE_FRAME_IDS = ("/jhu_daVinci_left", "/jhu_daVinci_right")
-TF_PARENT = "jhu_daVinci_left"
-TF_CHILD = "psm1_tool_tip"
-RIGHT_STAMP_OFFSET_S = 0.004  # the dVRK stamps its two cameras separately, a few ms apart
 
 
 def calibration_yaml(rig: StereoRig, right: bool) -> str:
