@@ -12,9 +12,9 @@ CATKIN_ARGS := -DPYTHON_EXECUTABLE=$(PY) -DPython3_EXECUTABLE=$(PY) -DCMAKE_BUIL
 # Each test run uses its own ROS master port so that it never talks to a user's roscore.
 export ROS_MASTER_URI ?= http://localhost:11411
 
-.PHONY: setup debs venv workspace build test test-python test-ros bench demo clean
+.PHONY: setup debs venv footage setup-footage workspace build test test-python test-ros bench demo clean
 
-setup: debs venv workspace
+setup: debs venv setup-footage workspace
 
 debs:
 	tools/install-debian-packages.sh
@@ -26,6 +26,16 @@ $(VENV)/.installed: requirements.txt setup.py
 	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $@
+
+# The real test footage (docs/footage.md): SOFTTRACK_DATA or ../shared/data when complete, else
+# fetched (pinned, sha256-checked) into ~/.cache/softtrack/data; SOFTTRACK_DATA_MIRROR names a mirror.
+# In `make setup` a failed fetch (offline) is one warning line and the rest of the setup goes on,
+# since robot workstations are often offline; `make test` then stops with the same line.
+footage: venv
+	$(PY) -m softtrack.footage fetch
+
+setup-footage: venv
+	$(PY) -m softtrack.footage fetch --setup
 
 # A catkin workspace in the ignored build/ folder, with this repository linked as src/softtrack
 # (entry by entry, see tools/link-package.sh).
@@ -39,12 +49,15 @@ build: workspace
 test: test-python test-ros
 
 test-python:
+	$(PY) -m softtrack.footage check
 	$(PY) -m pytest -q test/python
 
 # catkin_test_results names the failed files; tools/test-failures.py then says why, last, where
-# the tail of a CI log shows it.
+# the tail of a CI log shows it. The C++ tests find the footage by SOFTTRACK_DATA: set here to the
+# folder the resolver (softtrack.footage) found.
 test-ros:
-	cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | $(ROOT)/tools/quiet-build.sh
+	data=$$($(PY) -m softtrack.footage path) && export SOFTTRACK_DATA="$$data" && \
+	  cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | $(ROOT)/tools/quiet-build.sh
 	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results || { $(ROOT)/tools/test-failures.py build/test_results; exit 1; }
 
 bench:

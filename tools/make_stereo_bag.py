@@ -9,8 +9,8 @@ the crop), played forwards and backwards so that consecutive frames stay similar
 already rectified: camera_info has no distortion, R = I and K = P, so a raw-input pipeline rectifies
 with identity maps and a rectified-input pipeline (stereo_image_proc) can use image_raw directly.
 
-The data stays outside the repository (SOFTTRACK_DATA, default <repo>/../shared/data); the bag goes
-to build/ by default.
+The footage stays outside the repository (softtrack.footage finds it: SOFTTRACK_DATA, ../shared/data
+or the cache that `make setup` fills; docs/footage.md); the bag goes to build/ by default.
 """
 import argparse
 import os
@@ -21,10 +21,6 @@ import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WIDTH, HEIGHT = 1280, 720
-
-
-def data_dir():
-    return os.environ.get("SOFTTRACK_DATA", os.path.join(REPO, "..", "shared", "data"))
 
 
 def load_rectification(path):
@@ -87,11 +83,14 @@ def main(argv=None):
     import rosbag
     import rospy
 
-    surgt = os.path.join(data_dir(), "surgt_stereo")
-    names = sorted(os.listdir(os.path.join(surgt, "left"))) if os.path.isdir(surgt) else []
-    if not names:
-        print("make_stereo_bag: error: no SurgT pairs in %s (set SOFTTRACK_DATA)" % surgt, file=sys.stderr)
+    from softtrack import footage
+
+    try:
+        surgt = os.path.join(footage.data_dir(), "surgt_stereo")
+    except footage.FootageError as exc:
+        print("make_stereo_bag: error: %s" % exc, file=sys.stderr)
         return 2
+    names = sorted(os.listdir(os.path.join(surgt, "left")))
     focal, cx, cy, baseline_m = load_rectification(os.path.join(surgt, "rectify.yaml"))
     pairs = []
     for name in names:

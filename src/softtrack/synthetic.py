@@ -7,7 +7,6 @@ the true AC polygon of every frame is known: used by the tests and by ``softtrac
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, List, Optional, Sequence, Tuple
@@ -15,19 +14,16 @@ from typing import Iterator, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry
+from softtrack import footage, geometry
 
 
 def data_dir() -> Path:
-    """The shared real footage: $SOFTTRACK_DATA, else ../shared/data beside the repository."""
-    env = os.environ.get("SOFTTRACK_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2].parent / "shared" / "data"
+    """The real footage's folder (softtrack.footage: $SOFTTRACK_DATA, ../shared/data or the cache)."""
+    return footage.data_dir()
 
 
 def tissue_image() -> np.ndarray:
-    """A real in-vivo frame (porcine abdomen, 1280x1024) from the shared data."""
+    """A real in-vivo frame (porcine abdomen, 1280x1024) of the footage (SurgT pair 0000)."""
     path = data_dir() / "surgt_stereo" / "left" / "0000.png"
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:

@@ -1,4 +1,4 @@
-"""Shared fixtures: real tissue frames from ../shared/data under known motion."""
+"""Shared fixtures: real tissue frames (the footage, docs/footage.md) under known motion."""
 
 import os
 import subprocess
@@ -8,14 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from softtrack.footage import FootageError
 from softtrack.synthetic import Motion, data_dir, make_sequence
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def pytest_configure(config):
-    if not (data_dir() / "surgt_stereo" / "left" / "0000.png").exists():
-        raise pytest.UsageError(f"shared data not found at {data_dir()} (set SOFTTRACK_DATA)")
+    # No complete copy of the footage: the resolver's one line and exit status 2, before any test
+    # module reads a frame (and fails in its own words).
+    try:
+        data_dir()
+    except FootageError as exc:
+        pytest.exit(f"softtrack: error: {exc}", returncode=2)
 
 
 @pytest.fixture(scope="session")
