@@ -149,7 +149,10 @@ def assert_good_copy(cache, entries):
 def test_committed_registry_matches_the_copy_in_use():
     copy = footage.data_dir()
     entries = footage.registry_files()
-    assert len(entries) == 482 and len({e["path"] for e in entries}) == 482
+    # Every file of the copy is in the registry (else a clone that fetches would lack it), once.
+    footage_files = [f for f in files_under(copy)
+                     if f not in ("README.md", "sources.json") and not f.startswith(".")]
+    assert sorted(e["path"] for e in entries) == footage_files
     for entry in entries:
         digest = footage.sha256_of(copy / entry["path"])
         if "convert" in entry:
@@ -202,7 +205,10 @@ def test_fetch_with_a_complete_shared_copy_writes_nothing(layout, subset, server
 
 def test_no_complete_copy_stops_pytest_with_one_line_and_exit_2(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(Path(__file__))],
+        # --collect-only: the check comes before collection, and a broken one must not run this
+        # test again inside itself
+        [sys.executable, "-m", "pytest", "-q", "--collect-only", "-p", "no:cacheprovider",
+         str(Path(__file__))],
         capture_output=True, text=True, timeout=120, cwd=REPO,
         env=dict(os.environ, **{footage.ENV_DATA: str(tmp_path)}))
     assert result.returncode == 2
