@@ -67,16 +67,38 @@ def _segments_cross(p1, p2, q1, q2) -> bool:
 
 
 def is_self_intersecting(poly: np.ndarray) -> bool:
-    """True when two non-adjacent edges of the closed polygon meet.  O(N^2): for drawn polygons."""
+    """True when two non-adjacent edges of the closed polygon meet (cross or touch).
+
+    Every pair of edges at once, in numpy (the test of :func:`_segments_cross`, vectorized): the
+    pair-by-pair loop took 0.2-0.7 s for 256 vertices on the 2-core machine, while holding the GIL
+    of the tracker node that checks a polygon from the service."""
+    poly = np.asarray(poly, dtype=np.float64)
     n = len(poly)
-    for i in range(n):
-        a1, a2 = poly[i], poly[(i + 1) % n]
-        for j in range(i + 1, n):
-            if j == i or (j + 1) % n == i or j == (i + 1) % n:
-                continue  # adjacent edges share a vertex
-            if _segments_cross(a1, a2, poly[j], poly[(j + 1) % n]):
-                return True
-    return False
+    if n < 4:
+        return False  # a triangle's edges are all adjacent
+    i, j = np.triu_indices(n, k=2)  # j >= i + 2: not the next edge
+    keep = ~((i == 0) & (j == n - 1))  # nor the closing edge, adjacent to the first
+    start, end = poly, np.roll(poly, -1, axis=0)
+    # only edges whose bounding boxes overlap can meet: for a drawn outline, a few pairs of the N^2
+    lo, hi = np.minimum(start, end) - 1e-12, np.maximum(start, end) + 1e-12
+    i, j = i[keep], j[keep]
+    near = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
+    i, j = i[near], j[near]
+    p1, p2, q1, q2 = start[i], end[i], start[j], end[j]
+
+    def orient(a, b, c):
+        v = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        return np.where(np.abs(v) < 1e-12, 0, np.sign(v))
+
+    def on_segment(a, b, c):
+        lo, hi = np.minimum(a, b) - 1e-12, np.maximum(a, b) + 1e-12
+        return np.all((lo <= c) & (c <= hi), axis=1)
+
+    o1, o2, o3, o4 = orient(p1, p2, q1), orient(p1, p2, q2), orient(q1, q2, p1), orient(q1, q2, p2)
+    meet = ((o1 != o2) & (o3 != o4)) \
+        | ((o1 == 0) & on_segment(p1, p2, q1)) | ((o2 == 0) & on_segment(p1, p2, q2)) \
+        | ((o3 == 0) & on_segment(q1, q2, p1)) | ((o4 == 0) & on_segment(q1, q2, p2))
+    return bool(meet.any())
 
 
 def validate_polygon(points, frame_size: Tuple[int, int], max_vertices: int = 1000) -> np.ndarray:

@@ -108,3 +108,25 @@ class _MillionVertices:
 def test_too_many_vertices_are_refused_before_any_vertex_is_read():
     with pytest.raises(geometry.PolygonError, match="1000000 vertices; at most 256"):
         geometry.validate_polygon(_MillionVertices(), (640, 360), max_vertices=256)
+
+
+def _self_intersecting_pair_by_pair(poly):
+    """The reference: every pair of non-adjacent edges through geometry._segments_cross."""
+    n = len(poly)
+    return any(geometry._segments_cross(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n])
+               for i in range(n) for j in range(i + 2, n) if not (i == 0 and j == n - 1))
+
+
+def test_self_intersection_agrees_with_the_pair_by_pair_test():
+    rng = np.random.default_rng(7)
+    verdicts = []
+    for trial in range(300):
+        n = int(rng.integers(3, 12))
+        poly = rng.integers(0, 8, (n, 2)).astype(float)  # a small grid: touching and collinear cases
+        if trial % 3 == 0:  # and star-shaped simple ones
+            angles = np.sort(rng.uniform(0, 2 * np.pi, n))
+            poly = np.stack([50 + 30 * np.cos(angles), 50 + 30 * np.sin(angles)], 1)
+        expected = _self_intersecting_pair_by_pair(poly)
+        assert geometry.is_self_intersecting(poly) == expected, poly.tolist()
+        verdicts.append(expected)
+    assert 30 < sum(verdicts) < 270  # both verdicts were tried
