@@ -228,7 +228,7 @@ def _convert_png_to_jpeg(png: Path, jpeg: Path) -> None:
     ok, encoded = (False, None) if image is None else cv2.imencode(
         ".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
     if not ok:
-        raise ValueError(f"cannot convert {png.name} to JPEG")  # not a hash error: not retried
+        raise ValueError(f"cannot convert {png.name} to JPEG")
     jpeg.write_bytes(encoded.tobytes())
 
 
