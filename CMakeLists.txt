@@ -134,6 +134,19 @@ if(CATKIN_ENABLE_TESTING)
   add_rostest(test/rostest/dvrk_replay.test
               ARGS bag:=${SOFTTRACK_TEST_SCENE}/scene.bag polygon:=${SOFTTRACK_TEST_SCENE}/polygon.json
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  # The README's bag command as typed (1x, no --delay) on a panning 1280x720 bag with dVRK topics.
+  set(SOFTTRACK_TEST_SCENE_EXP1 ${CMAKE_CURRENT_BINARY_DIR}/test_scene_exp1)
+  add_custom_command(OUTPUT ${SOFTTRACK_TEST_SCENE_EXP1}/scene.bag
+    COMMAND ${PYTHON_EXECUTABLE} -m softtrack simulate exp1 --size 1280x720 --frames 200 --bag --quiet
+            --out ${SOFTTRACK_TEST_SCENE_EXP1}
+    WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}
+    COMMENT "softtrack simulate: the bag command test's bag")
+  add_custom_target(softtrack_test_bag_exp1 DEPENDS ${SOFTTRACK_TEST_SCENE_EXP1}/scene.bag)
+  add_dependencies(tests softtrack_test_bag_exp1)
+  catkin_install_python(PROGRAMS test/rostest/bag_command_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/bag_command.test ARGS scene:=${SOFTTRACK_TEST_SCENE_EXP1}
+              DEPENDENCIES softtrack_nodelets softtrack_test_bag_exp1)
   catkin_install_python(PROGRAMS test/rostest/tool_distance_replay_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tool_distance_replay.test ARGS scene:=${SOFTTRACK_TEST_SCENE}

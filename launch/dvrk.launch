@@ -13,6 +13,8 @@
   <arg name="bag" default=""/>
   <arg name="bag_rate" default="1.0"/>
   <arg name="bag_args" default=""/>
+  <!-- how long (s) the bag is held for the pipeline to be ready before the gate gives up (one error line) -->
+  <arg name="bag_gate_timeout" default="120"/>
   <!-- true when the images are already rectified (softtrack's simulator bags are) -->
   <arg name="rectified" default="false"/>
   <!-- the cloud, the rectified image and so the tracker work at 1/downsampling_factor resolution -->
@@ -58,8 +60,16 @@
   <arg name="memory_report_period" default="60.0"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
+  <!-- the bag starts paused and bag_gate resumes it once the tracker node (warm) and the dense cloud
+       are connected to their inputs: initial_polygon, drawn on the bag's first image, is placed on
+       that image (played while the nodes started, its first ~40 frames went unseen) -->
   <node pkg="rosbag" type="play" name="bag_player" if="$(eval bag != '')" required="false"
-        args="--clock --quiet --rate $(arg bag_rate) $(arg bag_args) $(arg bag)"/>
+        args="--clock --quiet --pause --rate $(arg bag_rate) $(arg bag_args) $(arg bag)"/>
+  <node pkg="softtrack" type="bag_gate" name="bag_gate" if="$(eval bag != '')" output="screen">
+    <param name="player" value="/bag_player"/>
+    <param name="stereo_rig_name" value="$(arg stereo_rig_name)"/>
+    <param name="timeout" value="$(arg bag_gate_timeout)"/>
+  </node>
 
   <group ns="$(arg stereo_rig_name)">
     <node pkg="nodelet" type="nodelet" name="softtrack_manager" args="manager" output="screen"

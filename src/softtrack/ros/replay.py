@@ -164,7 +164,7 @@ def run(args) -> int:
         launch = ["roslaunch", "softtrack", "dvrk.launch", f"bag:={scene / 'scene.bag'}",
                   f"initial_polygon:={scene / 'polygon.json'}", "rectified:=true",
                   f"rviz:={'true' if want_rviz else 'false'}", f"camera_frame:={camera_frame}",
-                  f"bag_rate:={args.rate}", "bag_args:=--delay 8", "respawn:=false",
+                  f"bag_rate:={args.rate}", "respawn:=false",
                   "rviz_args:=--opengl 210"] + list(args.launch_args)
         log(f"roslaunch on {env['ROS_MASTER_URI']}" + (f", DISPLAY={env.get('DISPLAY')}" if want_rviz else ""))
         procs.start(launch, env=env, stdout=open(out / "roslaunch.log", "w"), stderr=subprocess.STDOUT)
@@ -241,10 +241,14 @@ def record(out: Path, gt, env, want_rviz: bool, args):
         with lock:
             arrivals[m.header.stamp.to_nsec()] = time.perf_counter()
 
+    dropped = {}
+
     def on_constraint(m):
         now = time.perf_counter()
         with lock:
-            answers[m.header.stamp.to_nsec()] = (now, m)
+            # an image the tracker node had no time for gets an answer of phase "dropped" (never
+            # valid): not an answer of the tracker's, kept apart from the latency figures
+            (dropped if m.phase == "dropped" else answers)[m.header.stamp.to_nsec()] = (now, m)
 
     def on_overlay(m):
         import cv2
@@ -313,7 +317,7 @@ def record(out: Path, gt, env, want_rviz: bool, args):
     with lock:
         return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
                 "screenshot": shot_taken, "diagnostics": dict(diagnostics), "rectified": dict(rectified),
-                "right": dict(right)}
+                "right": dict(right), "dropped": dict(dropped)}
 
 
 def score(out: Path, scene: Path, figures) -> int:
@@ -366,6 +370,9 @@ def print_latency(figures) -> None:
     extra = n_out - len(lat)  # e.g. the watchdog's "lost" once the bag is over: no input frame's stamp
     print(f"constraint messages: {len(lat)} for {n_in} input frames ({100.0 * len(lat) / max(1, n_in):.1f} %)"
           + (f", and {extra} for no input frame (the watchdog's)" if extra else ""))
+    dropped = [s for s in figures.get("dropped", {}) if s in figures["arrivals"] and s not in figures["answers"]]
+    print(f"  frames the tracker node had no time for (answered as dropped, not valid): {len(dropped)}; "
+          f"answered either way: {100.0 * (len(lat) + len(dropped)) / max(1, n_in):.1f} % of the input frames")
     rect = figures.get("rectified", {})
     split = [((rect[s] - figures["arrivals"][s]) * 1000.0, (t_ans - rect[s]) * 1000.0)
              for s, (t_ans, _) in figures["answers"].items() if s in figures["arrivals"] and s in rect]

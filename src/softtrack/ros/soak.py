@@ -210,6 +210,9 @@ class Record:
     polygons: Dict[int, np.ndarray] = field(default_factory=dict)  # stamp -> valid AC, full-res pixels
     answer_order: List[int] = field(default_factory=list)  # stamps in the order answered
     lost_times: List[float] = field(default_factory=list)  # the watchdog's "lost" messages
+    #: the tracker node's answers (never valid) for images its mailbox dropped: counted there, so
+    #: not "answered" here (neither in the latency nor in the accounting)
+    dropped_answers: int = 0
     #: header.seq of every constraint received, in arrival order: rospy numbers a publisher's
     #: messages, so a gap is a constraint lost on its way here (its publisher queue overflowed)
     constraint_seqs: List[int] = field(default_factory=list)
@@ -248,6 +251,9 @@ class Soak:
                 self.rec.constraint_seqs.append(int(m.header.seq))
                 if m.phase == "lost":
                     self.rec.lost_times.append(now)
+                    return
+                if m.phase == "dropped":
+                    self.rec.dropped_answers += 1
                     return
                 self.rec.answers[s] = (now, bool(m.valid), m.phase, float(m.processing_ms), int(m.reinit_count),
                                        int(m.live_trackers))
@@ -371,6 +377,7 @@ class Soak:
             self.rec.polygons.clear()
             self.rec.errors.clear()
             self.rec.lost_times.clear()
+            self.rec.dropped_answers = 0
             self.rec.constraint_seqs.clear()
         self.t0 = time.perf_counter()
         self.sample()
@@ -499,6 +506,7 @@ class Soak:
             samples = list(rec.samples)
             lost_times, pauses = list(rec.lost_times), list(rec.pauses)
             seqs = list(rec.constraint_seqs)
+            dropped_answers = rec.dropped_answers
             diag_names = sorted(rec.diag)
         n = len(stamps)
         wall = (t_pub[-1] - t_pub[0]) if n > 1 else float("nan")
@@ -600,6 +608,7 @@ class Soak:
                "rectified_out": count(dc1, "rectified left images") - count(dc0, "rectified left images"),
                "tracker_received": count(tr1, "received") - count(tr0, "received"),
                "tracker_dropped": count(tr1, "dropped") - count(tr0, "dropped"),
+               "tracker_dropped_answered": dropped_answers,
                "tracker_lost_in_transport": (count(tr1, "dropped_in_transport")
                                              - count(tr0, "dropped_in_transport")),
                "dense_lost_before_callback": max(
@@ -787,7 +796,8 @@ def print_summary(s: dict, fails: List[str]) -> None:
           f"{acc['dense_received_left']} left, {acc['dense_received_right']} right, synchronized {acc['dense_synchronized']}, left pairs "
           f"{acc['dense_left_pairs']}, rectified out {acc['rectified_out']} (left refused "
           f"{acc['dense_left_refused']}), pairs dropped {acc['dense_dropped']} {acc['dense_dropped_by_reason']}; tracker: "
-          f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']}, bad {acc['tracker_bad']}, "
+          f"received {acc['tracker_received']}, dropped {acc['tracker_dropped']} (answered as dropped "
+          f"{acc.get('tracker_dropped_answered', 0)}), bad {acc['tracker_bad']}, "
           f"constraints lost on the way here (header.seq gaps) {acc.get('constraints_lost_in_transport', 0)}")
     for stage, k in acc["lost_by_stage"].items():
         if k:

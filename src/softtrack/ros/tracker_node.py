@@ -6,7 +6,8 @@ Subscribes ``image`` (the rectified left image; in dvrk.launch the dense-cloud n
 ``~overlay`` (the surgeon's HUD, only while someone watches) and diagnostics.  Services
 ``~set_constraint`` (softtrack/SetConstraint) and ``~force_reinit`` (std_srvs/Trigger).
 
-Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...] list),
+Parameters: ``~initial_polygon`` (a polygon.json path or an inline [[x, y], ...] list, drawn on
+the first image the node receives: it is placed on that image),
 ``~initial_polygon_scale`` (multiplies it, e.g. 0.5 for a full-resolution polygon on the
 half-resolution rectified image), ``~mode`` and every field of TrackerConfig by its name;
 ``~state_dir`` (default ``$ROS_HOME/softtrack``, i.e. ``~/.ros/softtrack``) and ``~restore``;
@@ -32,7 +33,9 @@ time; a time jump back would end a rospy.Timer).
 
 Latency stays bounded: the subscriber keeps only the newest image (queue_size=1) and hands it to a
 processing thread through a one-slot mailbox; an image replaced before it was processed is counted
-as dropped.  Under sustained overload while the re-initialization worker runs, the processing
+as dropped and answered with a not-valid ActiveConstraint of phase "dropped" stamped with it (just
+before the next image's answer: answers keep the images' order), so that every image received gets
+an answer.  Under sustained overload while the re-initialization worker runs, the processing
 thread waits ``~yield_to_reinit`` (default 1.0) times its last frame's time before the next one
 (softtrack.ros.reinit_pacing; 0 = never wait).  Bad images get a throttled error naming the
 reason and are counted; the node lives on.
@@ -126,26 +129,35 @@ def default_state_dir() -> str:
 
 
 class Mailbox:
-    """A one-slot, latest-wins hand-over between the subscriber and the processing thread."""
+    """A one-slot, latest-wins hand-over between the subscriber and the processing thread.  The
+    items it replaced (never to be processed) are handed over with the next one, oldest first, so
+    that they can be answered in order (the newest MAX_SKIPPED of them: bounded memory)."""
+
+    MAX_SKIPPED = 100
 
     def __init__(self):
         self._cv = threading.Condition()
         self._item = None
+        self._skipped = deque(maxlen=self.MAX_SKIPPED)
         self.dropped = 0
 
     def put(self, item) -> None:
         with self._cv:
             if self._item is not None:
                 self.dropped += 1
+                self._skipped.append(self._item)
             self._item = item
             self._cv.notify()
 
     def take(self, timeout: float):
+        """(the newest item or None after ``timeout`` s without one, [the items it replaced])."""
         with self._cv:
             if self._item is None:
                 self._cv.wait(timeout)
             item, self._item = self._item, None
-            return item
+            skipped = list(self._skipped)
+            self._skipped.clear()
+            return item, skipped
 
 
 class TrackerNode:
@@ -161,6 +173,7 @@ class TrackerNode:
         # decoded only when a polygon was drawn on one of them
         self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, Image message)
         self.keyframes = deque(maxlen=KEYFRAMES)  # (stamp, Image message), one a second
+        self.first_image_stamp = None  # of the first image received: ~initial_polygon is drawn on it
         self.defined = False
         self.size = None
         self.new_size, self.new_size_count = None, 0
@@ -292,6 +305,8 @@ class TrackerNode:
             self.last_image_wall = now
             self.watchdog_fired = None
             self.history.append((stamp, msg))
+            if self.first_image_stamp is None:
+                self.first_image_stamp = stamp
             if not self.keyframes or (stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
                     or stamp < self.keyframes[-1][0]:
                 self.keyframes.append((stamp, msg))
@@ -300,7 +315,12 @@ class TrackerNode:
     def loop(self):
         frozen = False
         while not rospy.is_shutdown():
-            msg = self.mailbox.take(0.5)
+            msg, skipped = self.mailbox.take(0.5)
+            for old in skipped:
+                # an image the tracker had no time for is answered all the same, as no AC: whoever
+                # waits for that image's constraint learns that none is claimed for it; before the
+                # newer image's answer, so that answers keep the images' order
+                self.publish(old, None, "dropped")
             if msg is None:
                 continue
             t0 = time.monotonic()
@@ -384,6 +404,10 @@ class TrackerNode:
                     return
             self.size = size
             pending, self.pending_polygon = self.pending_polygon, None
+            if pending is not None and pending[1] is None and pending[2] == "initial_polygon":
+                # drawn on the first image received (a bag's first image: dvrk.launch holds the bag
+                # until this node listens), placed there even if the tracker was busy when it came
+                pending = (pending[0], self.first_image_stamp, pending[2])
             restore, self.pending_restore = (self.pending_restore, None) if pending is None else (None, None)
             with self.history_lock:
                 jumped, self.time_jumped = self.time_jumped, False
