@@ -4,9 +4,11 @@ tells a drifting or wrong constraint over an hour from a good one."""
 import math
 
 import numpy as np
+import pytest
 
 from softtrack.evaluation.records import GtFrame
-from softtrack.ros.soak import ac_quality
+from softtrack.ros.soak import ac_quality, resolve_warmup
+from softtrack.ros.soak import main as soak_main
 
 SQUARE = np.array([[100, 100], [300, 100], [300, 300], [100, 300]], np.float32)  # 40 000 px
 SIZE = (1280, 720)
@@ -131,3 +133,19 @@ def test_constraints_lost_on_the_way_to_the_driver_close_the_trackers_books():
     acc["constraints_lost_in_transport"] = 0
     assert tracker_books_difference(acc) == 7
     assert any("the tracker node processed 3377 frames, answered 3370" in f for f in judge(s, args))
+
+
+def test_the_warm_up_shrinks_with_a_short_run_and_leaves_the_windows_frames():
+    assert resolve_warmup(60.0) == 5.0
+    assert resolve_warmup(10.0) == 5.0
+    assert resolve_warmup(5.0) == 2.5  # `make soak SOAK_ARGS="--video-minutes 5"`: half of it
+    assert resolve_warmup(10.0, 4.0) == 4.0  # as asked
+    for video, warm in ((5.0, 5.0), (5.0, 7.0), (5.0, -1.0), (0.0, None)):
+        with pytest.raises(ValueError):
+            resolve_warmup(video, warm)
+
+
+def test_a_run_no_longer_than_its_warm_up_is_refused_at_once(capsys):
+    assert soak_main(["--video-minutes", "5", "--warmup-minutes", "5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("softtrack soak: --warmup-minutes 5 leaves nothing"), err

@@ -48,6 +48,9 @@ from softtrack.ros.graph import node_pids, proc_rss_mb, workspace_problem
 from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
+#: video minutes of a run left out before its first window (memory, latency): the nodes fill their
+#: caches (the tracker node keeps a keyframe a second for a minute of wall time)
+DEFAULT_WARMUP_MINUTES = 5.0
 LEFT_IMAGE = "/jhu_daVinci/left/image_raw"
 RIGHT_IMAGE = "/jhu_daVinci/right/image_raw"
 LEFT_INFO = "/jhu_daVinci/left/camera_info"
@@ -850,7 +853,9 @@ def parser() -> argparse.ArgumentParser:
                          "synchronizer's max_stamp_difference must be at least this and below one period "
                          "minus this, so a faster --rate needs a smaller offset)")
     ap.add_argument("--video-minutes", type=float, default=60.0)
-    ap.add_argument("--warmup-minutes", type=float, default=5.0)
+    ap.add_argument("--warmup-minutes", type=float, default=None,
+                    help=f"video minutes left out before the first window (default {DEFAULT_WARMUP_MINUTES:g}, "
+                         "or half of a shorter run); must be shorter than the run")
     ap.add_argument("--faults", action="store_true", help="inject faults (pause, bad pair, force_reinit)")
     ap.add_argument("--fault-every", type=float, default=60.0, help="video seconds between faults")
     ap.add_argument("--pause-s", type=float, default=1.0)
@@ -884,8 +889,24 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def resolve_warmup(video_minutes: float, warmup_minutes=None) -> float:
+    """The warm-up, in video minutes, of a run of ``video_minutes``: ``warmup_minutes`` when given,
+    which must leave part of the run after it (ValueError saying so otherwise); by default
+    DEFAULT_WARMUP_MINUTES, or half of a run shorter than twice that.  A run no longer than its
+    warm-up has empty windows: `--video-minutes 5` used to run 3 minutes and then fail on them."""
+    if not video_minutes > 0:
+        raise ValueError(f"--video-minutes must be > 0, not {video_minutes:g}")
+    if warmup_minutes is None:
+        return min(DEFAULT_WARMUP_MINUTES, video_minutes / 2.0)
+    if not 0 <= warmup_minutes < video_minutes:
+        raise ValueError(f"--warmup-minutes {warmup_minutes:g} leaves nothing of a {video_minutes:g}-minute "
+                         f"run to judge: it must be shorter than --video-minutes")
+    return warmup_minutes
+
+
 def soak(args) -> tuple:
     """Runs one soak with a ROS node already initialized; returns (summary, failures)."""
+    args.warmup_minutes = resolve_warmup(args.video_minutes, args.warmup_minutes)
     scene = Path(args.scene).resolve()
     keep_big_buffers_on_the_heap()  # before the frames: they are 2.7 MB buffers too
     frames = load_frames(scene / "scene.bag")
@@ -915,6 +936,11 @@ def main(argv=None) -> int:
     if args.rate <= 0 or not 0 <= args.right_offset_ms < 1000.0 / args.rate:
         print(f"softtrack soak: --rate must be > 0 and --right-offset-ms in [0, one period); got "
               f"{args.rate} Hz and {args.right_offset_ms} ms", file=sys.stderr)
+        return 2
+    try:  # refused now, not after the run
+        args.warmup_minutes = resolve_warmup(args.video_minutes, args.warmup_minutes)
+    except ValueError as exc:
+        print(f"softtrack soak: {exc}", file=sys.stderr)
         return 2
     for out in (args.json, args.answers):  # refused now, not after half an hour of run
         if out:
