@@ -192,3 +192,39 @@ def test_options_of_the_other_kind_of_scene_are_refused(tmp_path):
                                                  "--bag"))
     assert "--tools" in _one_error_line(_softtrack("simulate", "exp1", "--out", str(tmp_path / "b"),
                                                    "--tools", str(TOOLS)))
+
+
+def test_texture_score_follows_the_tissue_and_the_still_polygon_does_not():
+    from softtrack.evaluation import pingpong
+    first = cv2.imread(str(DATA / "davinci_stereo" / "clip" / "left" / "0000.jpg"))
+    shift = np.float64([[1, 0, 14.0], [0, 1, -9.0]])
+    moved = cv2.warpAffine(first, shift, (first.shape[1], first.shape[0]),
+                           borderMode=cv2.BORDER_REFLECT)
+    drawn = np.asarray(pingpong.POLYGON, np.float64)
+    scores = pingpong.texture_scores(first, moved, drawn, drawn + (14.0, -9.0))
+    assert scores["tracked"] > 0.98
+    assert scores["still"] < pingpong.MOVED_NCC < scores["tracked"]
+    # a claimed polygon of another vertex count has no homography to the drawn one
+    assert pingpong.texture_scores(first, moved, drawn, drawn[:4])["tracked"] is None
+    assert pingpong.pingpong_sequence([1, 2, 3]) == [1, 2, 3, 2, 1]
+
+
+def test_pingpong_without_the_clip_is_one_line(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "softtrack.evaluation.pingpong", "--out",
+                           str(tmp_path / "o"), "--clip", str(tmp_path / "none")],
+                          capture_output=True, text=True)
+    assert "clip folder not found" in _one_error_line(done)
+
+
+def test_claimed_share_where_the_instrument_covers_less_than_half():
+    from softtrack.evaluation.realwarp_suite import low_cover_claimed_pct
+    square = [[0, 0], [10, 0], [10, 10]]
+    gt = [{"frame": 0, "polygon": square, "instrument_fraction": 0.0, "in_image_fraction": 1.0},
+          {"frame": 1, "polygon": square, "instrument_fraction": 0.7, "in_image_fraction": 1.0},
+          {"frame": 2, "polygon": square, "instrument_fraction": 0.2, "in_image_fraction": 1.0},
+          {"frame": 3, "polygon": None, "instrument_fraction": 0.0, "blackout": True},
+          {"frame": 4, "polygon": square, "instrument_fraction": 0.0, "in_image_fraction": 0.3},
+          {"frame": 5, "polygon": square, "instrument_fraction": 0.1, "in_image_fraction": 1.0}]
+    out = {0: {"polygon": square}, 1: {"polygon": None}, 2: {"polygon": None},
+           5: {"polygon": square}}
+    assert low_cover_claimed_pct(gt, out) == pytest.approx(100 * 2 / 3)

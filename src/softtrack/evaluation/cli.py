@@ -109,8 +109,10 @@ def register(subparsers) -> None:
                        help="working folder (default suite-out)")
     suite.add_argument("--frames", type=_positive_int, metavar="N",
                        help="frames per scenario (default: the simulator's)")
-    suite.add_argument("--scenarios", default="exp1,exp2,exp3,exp4,exp5", metavar="LIST",
-                       help="comma-separated scenarios (default exp1,...,exp5)")
+    from .suite import DEFAULT_SCENARIOS
+    suite.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS), metavar="LIST",
+                       help="comma-separated scenarios (default: exp1..exp5 and the real-texture"
+                            " scenes real1..real4)")
     suite.add_argument("--methods", default="realtime,thesis,lk,csrt", metavar="LIST",
                        help="comma-separated methods (default realtime,thesis,lk,csrt)")
     suite.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")

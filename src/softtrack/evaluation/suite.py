@@ -30,6 +30,10 @@ from softtrack.cli import UserError
 from .report import fmt, table
 
 SCENARIOS = ("exp1", "exp2", "exp3", "exp4", "exp5")
+#: real-texture non-rigid scenes (``softtrack simulate realN``, issue #17): their own table and
+#: targets (evaluation/realwarp_suite.py), left out of the simulator's average
+REAL_SCENARIOS = ("real1", "real2", "real3", "real4")
+DEFAULT_SCENARIOS = SCENARIOS + REAL_SCENARIOS
 TRACKER_MODES = ("realtime", "thesis")
 BASELINE_METHODS = ("lk", "csrt")
 METHODS = TRACKER_MODES + BASELINE_METHODS
@@ -270,7 +274,9 @@ SUITE_END_MARKER = "<!-- end of the softtrack suite's output; what follows is ke
 
 
 def write_markdown(path: Path, summary: dict) -> None:
-    rows, scenarios, methods = summary["rows"], summary["scenarios"], summary["methods"]
+    rows, methods = summary["rows"], summary["methods"]
+    everything = summary["scenarios"]
+    scenarios = [s for s in everything if s not in REAL_SCENARIOS]
     lines = [
         "# softtrack benchmark results",
         "",
@@ -321,12 +327,18 @@ def write_markdown(path: Path, summary: dict) -> None:
         "",
         recovery_events_table(rows, scenarios, TARGET_METHOD, markdown=True),
         "",
+    ]
+    real = [s for s in everything if s in REAL_SCENARIOS]
+    if real:
+        from .realwarp_suite import markdown_lines as real_lines
+        lines += real_lines(rows, real, methods, TARGET_METHOD, summary.get("pingpong"))
+    lines += [
         "## Wall time per step",
         "",
         "Seconds per process (start-up, reading frames and, for `track`, pacing at the source's"
         " frame rate included; evaluation not included).",
         "",
-        step_time_table(summary["step_seconds"], scenarios, methods, markdown=True),
+        step_time_table(summary["step_seconds"], everything, methods, markdown=True),
         "",
     ]
     if summary["failures"]:
@@ -350,7 +362,10 @@ def default_frames() -> Dict[str, int]:
         from softtrack.sim.scenarios import SCENARIOS as SIMULATED
     except ImportError:
         return {}
-    return {name: scenario.default_frames for name, scenario in SIMULATED.items()}
+    lengths = {name: scenario.default_frames for name, scenario in SIMULATED.items()}
+    from softtrack.sim.realwarp import REAL_SCENES
+    lengths.update({name: scene.default_frames for name, scene in REAL_SCENES.items()})
+    return lengths
 
 
 def full_length_estimate(step_seconds: Dict[str, float], frames: int, scenarios) -> Optional[str]:
@@ -359,8 +374,9 @@ def full_length_estimate(step_seconds: Dict[str, float], frames: int, scenarios)
     lengths = default_frames()
     if not lengths or not all(s in lengths for s in scenarios):
         return None
-    total = sum(seconds * lengths[key.split("/")[0]] / frames
-                for key, seconds in step_seconds.items())
+    # steps of no scenario (the ping-pong on the real clip) do not scale with --frames
+    total = sum(seconds * lengths[key.split("/")[0]] / frames if key.split("/")[0] in lengths
+                else seconds for key, seconds in step_seconds.items())
     return (f"estimated wall time at the default lengths"
             f" ({', '.join(f'{s} {lengths[s]}' for s in scenarios)} frames): {total / 60:.0f} min")
 
@@ -440,10 +456,27 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
                 continue
             (run_dir / "evaluation.json").write_text(json.dumps(result))
             rows[scenario][method] = summarize(result)
+            if scenario in REAL_SCENARIOS:
+                from .realwarp_suite import scene_figures
+                rows[scenario][method].update(scene_figures(data, out_file, result))
+    sim_list = [s for s in scenario_list if s not in REAL_SCENARIOS]
+    real_list = [s for s in scenario_list if s in REAL_SCENARIOS]
+    pingpong = None
+    if real_list:
+        # the GT-free check on the real clip goes with the real-texture scenes
+        from .pingpong import METHODS as PINGPONG_METHODS, run_pingpong
+        print("[suite] ping-pong on davinci_stereo/clip", file=sys.stderr, flush=True)
+        tick = time.perf_counter()
+        try:
+            pingpong = run_pingpong(out_dir / "pingpong",
+                                    [m for m in method_list if m in PINGPONG_METHODS])
+        except UserError as exc:
+            failures.append(f"ping-pong: {exc}")
+        step_seconds["pingpong/all"] = time.perf_counter() - tick
     log.close()
 
     wall = time.perf_counter() - started
-    average = aggregate(rows, TARGET_METHOD, scenario_list) if TARGET_METHOD in method_list \
+    average = aggregate(rows, TARGET_METHOD, sim_list) if TARGET_METHOD in method_list \
         else {}
     checks = check_targets(average)
     frame_counts = sorted({r["frames"] for s in rows.values() for r in s.values() if r})
@@ -460,16 +493,29 @@ def run_suite(out_dir: Path, frames: Optional[int], scenarios: str, seed: int, m
         "wall_s": wall, "step_seconds": step_seconds,
         "estimate": full_length_estimate(step_seconds, frames, scenario_list) if frames else None,
         "rows": rows, "average": average, "targets": checks, "failures": failures,
+        "pingpong": pingpong,
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, default=str))
     markdown = Path(markdown_path) if markdown_path else out_dir / "results.md"
     write_markdown(markdown, summary)
 
-    print(summary_table(rows, scenario_list, method_list))
+    print(summary_table(rows, sim_list, method_list))
     print()
     if TARGET_METHOD in method_list:
         print(targets_table(checks))
         print()
+    if real_list:
+        from .pingpong import HEADERS, summary_rows
+        from .realwarp_suite import scenes_table, targets_table as real_targets_table
+        print(scenes_table(rows, real_list, method_list))
+        print()
+        print(real_targets_table(rows, [s for s in real_list if rows[s].get(TARGET_METHOD)
+                                        and rows[s][TARGET_METHOD]["split"] == "held-out"],
+                                 TARGET_METHOD))
+        print()
+        if pingpong:
+            print(table(HEADERS, summary_rows(pingpong)))
+            print()
     print(THESIS_REFERENCE)
     for failure in failures:
         print(f"failed: {failure}")
