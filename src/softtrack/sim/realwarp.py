@@ -233,7 +233,8 @@ class Instrument:
 
 
 def load_instrument(tools_dir: Path, frame_name: str, flip: Tuple[bool, bool] = (False, False)) -> Instrument:
-    """The largest instrument touching the border of tools frame ``frame_name`` (left view)."""
+    """The irrigator of tools frame ``frame_name`` (left view): the largest cut-out piece
+    touching the border in the frame's right half; mirrored as ``flip`` says."""
     tools_dir = Path(tools_dir)
     if not (tools_dir / "left").is_dir() or not (tools_dir / "tool_mask").is_dir():
         raise RealWarpError(f"instrument folder not found: {tools_dir} (needs left/ and tool_mask/)")
@@ -250,25 +251,28 @@ def load_instrument(tools_dir: Path, frame_name: str, flip: Tuple[bool, bool] = 
                             f" its frame {image_path.name} {frame.shape[1]}x{frame.shape[0]}")
     if mask.max() > 1:  # 0/255 masks as well as 0/1
         mask = (mask > 127).astype(np.uint8)
-    if flip[0]:
-        frame, mask = frame[:, ::-1], mask[:, ::-1]
-    if flip[1]:
-        frame, mask = frame[::-1], mask[::-1]
-    frame, mask = np.ascontiguousarray(frame), np.ascontiguousarray(mask)
     alpha = instrument_cutout(frame, mask)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats((alpha > COVERED_ALPHA).astype(np.uint8))
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(
+        (alpha > COVERED_ALPHA).astype(np.uint8))
     h, w = alpha.shape
     best, best_area = 0, 0
     for k in range(1, count):
         x, y, bw, bh, area = stats[k]
         touches = x == 0 or y == 0 or x + bw >= w or y + bh >= h
-        if touches and area > best_area:
+        # the irrigator, on the right in every tools frame; the needle driver on the left comes
+        # with the monitor's black caption box, which is not an instrument
+        if touches and centroids[k][0] > w / 2 and area > best_area:
             best, best_area = k, area
     if best == 0:
-        raise RealWarpError(f"no instrument touching the border in {mask_path}")
+        raise RealWarpError(f"no instrument touching the border in the right half of {mask_path}")
     component = labels == best
     # the component's own alpha, its feathered rim included
     alpha = alpha * (cv2.dilate(component.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    if flip[0]:
+        frame, alpha, component = frame[:, ::-1], alpha[:, ::-1], component[:, ::-1]
+    if flip[1]:
+        frame, alpha, component = frame[::-1], alpha[::-1], component[::-1]
+    frame, alpha = np.ascontiguousarray(frame), np.ascontiguousarray(alpha)
     ys, xs = np.nonzero(component)
     pts = np.stack([xs, ys], axis=1).astype(np.float64)
     centre = pts.mean(axis=0)
