@@ -174,6 +174,10 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/restart.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  # A set_constraint answered success survives a SIGKILL 0-50 ms after the answer.
+  catkin_install_python(PROGRAMS test/rostest/set_constraint_durable_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/set_constraint_durable.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
   catkin_install_python(PROGRAMS test/rostest/time_jump_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/time_jump.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
