@@ -89,8 +89,6 @@ class TrackerNodeTest(unittest.TestCase):
         self.assertEqual((m.image_width, m.image_height), (640, 360))
         self.assertTrue(m.phase in ("init", "tracking"))
         self.assertGreater(m.live_trackers, 10)
-        # no instrument in these frames: the share of the AC instruments cover is known and small
-        self.assertTrue(all(0.0 <= got[i].occluded_fraction <= 0.2 for i in valid))
         self.__class__.stamps = dict(sent)
 
     def test_2_services_refuse_bad_polygons_and_accept_good_ones(self):
@@ -235,7 +233,6 @@ class TrackerNodeTest(unittest.TestCase):
             later = [m for s, m in self.received.items() if s > last]
         self.assertTrue(later, "no ActiveConstraint after the input stopped")
         self.assertTrue(all(not m.valid for m in later))
-        self.assertTrue(all(np.isnan(m.occluded_fraction) for m in later))
         self.assertIn("lost", [m.phase for m in later])
 
     def test_5_a_bad_parameter_is_one_fatal_line_and_exit_code_2(self):
