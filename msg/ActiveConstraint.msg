@@ -16,6 +16,9 @@ bool valid
 
 float32 reliability           # reliability index of the last (re-)initialization, NaN if not valid
 float32 tracker_reliability   # live trackers / trackers started, NaN if not valid
+# share (0..1) of the AC that instruments cover, by softtrack's instrument mask; NaN if not valid
+# or when instrument masking is off (thesis mode)
+float32 occluded_fraction
 uint32 live_trackers
 uint32 reinit_count           # accepted re-initializations since the AC was defined
 float32 processing_ms         # tracker time for this image

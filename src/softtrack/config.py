@@ -36,6 +36,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "exits_are_not_losses": False,
     "reacquire_max_area_change": 0.0,
     "max_refind_hops": 0,
+    "instrument_masking": False,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -102,9 +103,26 @@ class TrackerConfig:
     #: the AC while tracking still holds (thesis: never, 0 = off); their positions in the reference
     #: frame come from the inverse homography, so the AC does not drift.
     replenish_fraction: float = 0.9
-    #: new trackers (replenished, re-claimed, scene corners) only where HSV saturation is at least
-    #: this: instruments and specular highlights are nearly colourless and do not move with tissue
-    min_tissue_saturation: float = 0.15
+    # --- instruments (softtrack.instruments) ------------------------------------------------
+    #: an instrument mask of every frame (thesis: none): no tracker starts on it (initial,
+    #: replenished, re-claimed, scene corners), and trackers it covers are occluded, not lost
+    #: (no vote on the motion, not counted against min_live_fraction). It replaces a rule of HSV
+    #: saturation >= 0.15 for tissue, which on davinci_stereo/tools 0021-0036 (left and right, at
+    #: scale 0.5) found 0.46 of the drawn instrument pixels at precision 0.90; this mask finds 0.74
+    #: at 0.52 (tools/bench_instrument_mask.py; the drawn masks are loose: precision is a lower bound)
+    instrument_masking: bool = True
+    #: instrument candidates: Lab a* (OpenCV's 8-bit scale minus 128) below this. This and the three
+    #: below: on tools 0005-0020 (both views) the grid point of tools/bench_instrument_mask.py --tune
+    #: with the largest recall at precision >= 0.60 (0.91 at 0.61)
+    instrument_max_redness: float = 8.0
+    #: the candidates' opening, a disc of this share of the frame's diagonal: removes specular
+    #: highlights and grey speckle of shadowed tissue
+    instrument_opening: float = 0.02
+    #: the smallest candidate region kept, a share of the frame's area
+    instrument_min_area: float = 0.015
+    #: the regions grown by this share of the frame's diagonal: rims, blurred edges, shadows;
+    #: tools 0005-0020, whose masks are drawn with a band of tissue around each instrument
+    instrument_margin: float = 0.055
     min_homography_points: int = 8
     #: trackers that leave the image are out of view, not lost: they do not count towards the
     #: failure fraction (thesis: they do, so an AC sliding out of view fails at 20 % outside)
@@ -281,6 +299,10 @@ class TrackerConfig:
             raise ValueError(f"fewer_hops_inlier_share must be in (0, 1], not {self.fewer_hops_inlier_share}")
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
+        if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",
+                                                         "instrument_margin")):
+            raise ValueError("instrument_opening, instrument_min_area and instrument_margin must be "
+                             "in [0, 1)")
         if self.max_refind_hops < 0:
             raise ValueError(f"max_refind_hops must be 0 (no bound) or more, not {self.max_refind_hops}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:

@@ -16,7 +16,8 @@ def register(sub) -> None:
         "track", help="track an active constraint through a video or an image folder",
         description="Track the polygon POLY.json (drawn on the first frame) through INPUT. Writes one "
                     "JSON line per input frame to OUT.jsonl: frame, phase, polygon (null = no AC "
-                    "claimed), reliability, tracker_reliability, trackers, ms, refind_hops.")
+                    "claimed), reliability, tracker_reliability, trackers, ms, refind_hops, "
+                    "occluded_fraction (share of the AC instruments cover; null = no AC claimed).")
     p.add_argument("input", metavar="INPUT", help="video file, or folder of images (file-name order)")
     p.add_argument("--polygon", required=True, metavar="POLY.json",
                    help='{"polygon": [[x, y], ...]} in INPUT pixel coordinates')

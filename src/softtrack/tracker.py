@@ -35,6 +35,8 @@ import numpy as np
 from softtrack import geometry
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector, shi_tomasi_corners
+from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, off_instruments, on_mask,
+                                  tissue_mask)
 from softtrack.model_buffer import ModelBuffer, Template, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.priority import lower_current_thread
@@ -76,6 +78,9 @@ class TrackResult:
     reinit_count: int = 0  #: accepted re-initializations so far
     #: re-finds between the surgeon's drawing and the claimed AC (None when none is claimed)
     refind_hops: Optional[int] = None
+    #: share (0..1) of the claimed AC that instruments cover, by softtrack's own mask
+    #: (softtrack.instruments); None when none is claimed or instrument_masking is off
+    occluded_fraction: Optional[float] = None
 
     def to_json(self) -> dict:
         return {
@@ -89,6 +94,8 @@ class TrackResult:
             "trackers": int(self.trackers),
             "ms": round(float(self.ms), 3),
             "refind_hops": self.refind_hops,
+            "occluded_fraction": (None if self.occluded_fraction is None
+                                  else round(float(self.occluded_fraction), 4)),
         }
 
 
@@ -120,6 +127,9 @@ class _Track:
     reliability: float
     h: Optional[np.ndarray] = None  #: homography reference frame -> current frame
     hops: int = 0  #: re-finds between the surgeon's drawing and this AC
+    #: (M, 2) float32, occluded trackers (an instrument covers them) in the reference frame: they
+    #: neither vote on the motion nor count as lost, and come back where the motion puts them
+    hidden_ref: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
 
 class Tracker:
@@ -145,6 +155,8 @@ class Tracker:
         self._worker: Optional[_Worker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
+        #: (frame, its instrument mask) of the last two frames asked for (_instruments)
+        self._instrument_masks: Deque[Tuple[Processed, np.ndarray]] = collections.deque(maxlen=2)
         #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
         #: scene-motion check compares with, from before an occluder reached the AC
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
@@ -164,14 +176,16 @@ class Tracker:
         self.__init__(self.config)
         p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
-        mask = geometry.polygon_mask(poly, p.gray.shape)
+        # no tracker, and no feature of the surgeon's template, on an instrument
+        mask = geometry.polygon_mask(poly, p.gray.shape) & tissue_mask(p.color, self.config, self._instruments(p))
         features = detect(self._detector, feature_image(p, self.config), mask)
         points = features.points
         if len(points) < self.config.min_trackers:
             points = np.vstack([points, corner_points(p.gray, mask, self.config.max_trackers)])
         if len(points) < 3:
             raise geometry.PolygonError(
-                f"only {len(points)} trackable points inside the polygon: draw it over textured tissue")
+                f"only {len(points)} trackable points inside the polygon: draw it over textured tissue, "
+                f"not over an instrument")
         self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config))
         self._start_track(features.strongest(self.config.max_trackers).points
                           if len(features) >= self.config.min_trackers else points, poly, 1.0)
@@ -219,6 +233,20 @@ class Tracker:
         """Whether the realtime worker is re-initializing now (always False in thesis mode)."""
         return self._worker is not None and self._worker.reinit_busy()
 
+    @property
+    def tracker_points(self) -> np.ndarray:
+        """(N, 2) the live trackers in input pixels (occluded ones not among them); empty when
+        there is no AC."""
+        tr = self._track
+        if tr is None:
+            return np.zeros((0, 2), np.float32)
+        return tr.points / self.config.scale
+
+    @property
+    def occluded_trackers(self) -> int:
+        """How many of the AC's trackers an instrument covers now (they come back when uncovered)."""
+        return 0 if self._track is None else len(self._track.hidden_ref)
+
     # ------------------------------------------------------------------------------ modes
     def _update_thesis(self, p: Processed, t0: float) -> TrackResult:
         if self._phase != REINIT and self._step(p):
@@ -232,6 +260,7 @@ class Tracker:
         features = detect(self._detector, feature_image(p, self.config), None,
                           self.config.max_frame_features)
         outcome = reinitialize(p, features, self.buffer.templates(), self._last_area, self.config)
+        outcome = trackers_off_instruments(outcome, p.color, self.config, self._instruments(p))
         outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, self._frame
         self._record(outcome)
         self._prev = p
@@ -323,8 +352,8 @@ class Tracker:
         """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
         if self._scene is None:
             return False
-        # the HSV conversion (~1 ms at 640x360) only in the frames that need the mask, once
-        tissue_of_this_frame = functools.cache(lambda: tissue_mask(p.color, self.config))
+        # the instrument mask only in the frames that need it, once
+        tissue_of_this_frame = functools.cache(lambda: tissue_mask(p.color, self.config, self._instruments(p)))
         pred = self._scene.update(p.gray, tissue_of_this_frame)
         if pred is None:
             if self._scene.lost:
@@ -340,6 +369,24 @@ class Tracker:
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
+
+    def _instruments(self, p: Processed) -> Optional[np.ndarray]:
+        """The instrument mask of ``p`` (softtrack.instruments), made once per frame; None when
+        instrument_masking is off."""
+        if not self.config.instrument_masking:
+            return None
+        for frame, mask in self._instrument_masks:
+            if frame is p:
+                return mask
+        mask = instrument_mask(p.color, self.config)
+        self._instrument_masks.append((p, mask))
+        return mask
+
+    def _occluded_fraction(self, tr: _Track) -> Optional[float]:
+        """The share of ``tr``'s AC the instruments cover in the current frame (``self._prev`` once
+        a frame is done); None when instrument_masking is off."""
+        mask = self._instruments(self._prev) if self._prev is not None else None
+        return None if mask is None else covered_fraction(mask, tr.polygon)
 
     def _drawn_area(self) -> float:
         """The AC's area as the surgeon drew it (0 before init)."""
@@ -388,6 +435,15 @@ class Tracker:
             alive &= (st2.reshape(-1) == 1) & (fb < cfg.lk_fb_threshold)
         nxt = nxt.reshape(-1, 2)
         w, hgt = p.size
+        instruments = self._instruments(p)
+        if instruments is not None:
+            covered = covered_trackers(instruments, tr.points, nxt, alive, cfg.lk_window,
+                                       self._instruments(self._prev))
+            if covered.any():  # occluded, not lost: kept aside by their reference positions
+                tr.hidden_ref = np.vstack([tr.hidden_ref, tr.ref_points[covered]])
+                tr.points, tr.ref_points, nxt, alive = (a[~covered] for a in (tr.points, tr.ref_points, nxt, alive))
+                if alive.any():  # the pile-up test restarts from the trackers still seen
+                    tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
         if cfg.exits_are_not_losses:
             # a tracker that was near the border and is gone, or has moved outside, left the view
             margin = cfg.lk_window / 2.0
@@ -403,7 +459,8 @@ class Tracker:
                     tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
         tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
         live = len(tr.points)
-        if live < max(cfg.min_trackers, cfg.min_homography_points) or live < cfg.min_live_fraction * tr.n_started:
+        if live < max(cfg.min_trackers, cfg.min_homography_points) or \
+                live < cfg.min_live_fraction * (tr.n_started - len(tr.hidden_ref)):
             return False
         h, inliers = cv2.findHomography(tr.ref_points, tr.points, cv2.RANSAC, cfg.ransac_threshold)
         if h is None or not geometry.is_plausible_quad_warp(h, tr.ref_polygon, cfg.max_area_change):
@@ -417,6 +474,8 @@ class Tracker:
             return False
         tr.polygon, tr.h = polygon, h
         self._last_area = area
+        if len(tr.hidden_ref):
+            self._uncover(tr, lambda q: geometry.transform_points(h, q), instruments, p.size)
         if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
             self._replenish(p, h)
         return True
@@ -424,10 +483,11 @@ class Tracker:
     def _replenish(self, p: Processed, h: np.ndarray) -> None:
         """Adds corner trackers inside the current AC; their reference positions via H^-1."""
         tr, cfg = self._track, self.config
-        mask = geometry.polygon_mask(tr.polygon, p.gray.shape)
+        mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, cfg, self._instruments(p))
         for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
             cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
-        want = max(0, min(cfg.max_trackers, tr.n_started) - len(tr.points))
+        # occluded trackers keep their places: they come back when the instrument has gone
+        want = max(0, min(cfg.max_trackers, tr.n_started) - len(tr.points) - len(tr.hidden_ref))
         if want < 4:
             return
         corners = corner_points(p.gray, mask, want)
@@ -439,8 +499,28 @@ class Tracker:
             return
         tr.points = np.vstack([tr.points, corners])
         tr.ref_points = np.vstack([tr.ref_points, ref])
-        tr.n_started = len(tr.points)
+        tr.n_started = len(tr.points) + len(tr.hidden_ref)
         tr.ref_anchor = tr.ref_points.mean(axis=0)
+
+    def _uncover(self, tr: _Track, to_current, instruments: np.ndarray, size: Tuple[int, int]) -> None:
+        """Brings back the occluded trackers the instruments no longer cover, where the motion of
+        the seen ones (``to_current``: reference frame -> this frame) puts them: as a replenished
+        tracker, placed by the fitted motion. Those it puts outside the view have left it (no longer
+        started)."""
+        pos = to_current(tr.hidden_ref).astype(np.float32)
+        w, hgt = size
+        margin = self.config.lk_window / 2.0
+        inside = (pos[:, 0] >= margin) & (pos[:, 1] >= margin) & (pos[:, 0] <= w - 1 - margin) & (
+            pos[:, 1] <= hgt - 1 - margin)
+        back = inside & ~on_mask(instruments, pos)
+        gone = ~np.isfinite(pos).all(axis=1) | ((pos[:, 0] < 0) | (pos[:, 1] < 0) | (pos[:, 0] > w - 1) | (
+            pos[:, 1] > hgt - 1))
+        if back.any():
+            tr.points = np.vstack([tr.points, pos[back]])
+            tr.ref_points = np.vstack([tr.ref_points, tr.hidden_ref[back]])
+            tr.ref_anchor = tr.ref_points.mean(axis=0)
+        tr.n_started -= int((gone & ~back).sum())
+        tr.hidden_ref = tr.hidden_ref[~back & ~gone]
 
     def _adopt(self, outcome: ReinitOutcome, p: Processed) -> None:
         """Thesis mode: the re-initialized AC becomes the tracked one, and enters the buffer."""
@@ -488,6 +568,7 @@ class Tracker:
         tr = self._track
         has = claim and tr is not None
         s = self.config.scale
+        occluded = self._occluded_fraction(tr) if has else None
         return TrackResult(
             polygon=tr.polygon / s if has else None,
             phase=self._phase,
@@ -498,14 +579,8 @@ class Tracker:
             frame=self._frame,
             reinit_count=self._reinit_count,
             refind_hops=tr.hops if has else None,
+            occluded_fraction=occluded,
         )
-
-
-def tissue_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
-    """255 where a pixel is saturated enough to be tissue: instruments (metal, black plastic) and
-    specular highlights are nearly colourless, and trackers there do not move with the tissue."""
-    sat = cv2.cvtColor(color, cv2.COLOR_BGR2HSV)[:, :, 1]
-    return np.where(sat >= config.min_tissue_saturation * 255, 255, 0).astype(np.uint8)
 
 
 def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
@@ -516,11 +591,28 @@ def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
 def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
                         config: TrackerConfig, hops: int = 0) -> Optional[Template]:
     """A tracking frame's template: the features inside the AC (``hops`` re-finds from the drawing)."""
-    features = detect(detector, feature_image(p, config), geometry.polygon_mask(polygon, p.gray.shape),
-                      config.max_template_features)
+    # an instrument's features would match the instrument wherever it is later
+    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(p.color, config)
+    features = detect(detector, feature_image(p, config), inside, config.max_template_features)
     if len(features) < config.min_trackers:
         return None
     return make_template(features, polygon, frame, "tracking", config, hops=hops)
+
+
+def trackers_off_instruments(outcome: ReinitOutcome, color: np.ndarray, config: TrackerConfig,
+                             instruments: Optional[np.ndarray] = None) -> ReinitOutcome:
+    """An accepted re-initialization's trackers and template features without those on an
+    instrument (``instruments``: the mask of ``color`` when already made); refused when too few
+    remain to track. Unchanged when instrument_masking is off."""
+    if not outcome.accepted or not config.instrument_masking:
+        return outcome
+    if instruments is None:
+        instruments = instrument_mask(color, config)
+    kept = off_instruments(outcome.tracker_features, instruments)
+    if len(kept) < max(config.min_trackers, config.min_homography_points):
+        return ReinitOutcome(None, outcome.reliability, f"refused: {len(kept)} trackers off the instruments",
+                             cluster_points=outcome.cluster_points, hops=outcome.hops)
+    return dataclasses.replace(outcome, tracker_points=kept.points, tracker_features=kept)
 
 
 class _Worker:
@@ -662,7 +754,7 @@ class _Worker:
         frame, p, templates, area, generation = job
         cfg = self.config
         features = detect(detector, feature_image(p, cfg), None, cfg.max_frame_features)
-        outcome = reinitialize(p, features, templates, area, cfg)
+        outcome = trackers_off_instruments(reinitialize(p, features, templates, area, cfg), p.color, cfg)
         track, frame_at, gray_at = None, frame, p.gray
         if outcome.accepted:
             outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,

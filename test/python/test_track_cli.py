@@ -46,8 +46,10 @@ def test_track_writes_one_line_per_frame_and_an_overlay(clip, tmp_path, source):
     assert proc.returncode == 0, proc.stderr
     lines = [json.loads(l) for l in out.read_text().splitlines()]
     assert [l["frame"] for l in lines] == list(range(len(seq.frames)))
-    keys = {"frame", "phase", "polygon", "reliability", "tracker_reliability", "trackers", "ms", "refind_hops"}
+    keys = {"frame", "phase", "polygon", "reliability", "tracker_reliability", "trackers", "ms", "refind_hops",
+            "occluded_fraction"}
     assert all(set(l) == keys for l in lines)
+    assert all(0.0 <= l["occluded_fraction"] <= 1.0 for l in lines)  # claimed in every frame
     assert lines[0]["phase"] == "init" and all(l["polygon"] for l in lines)
     assert all(l["ms"] > 0 for l in lines)
     assert "frame" in proc.stderr  # the progress bar
