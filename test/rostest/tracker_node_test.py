@@ -20,7 +20,7 @@ from std_srvs.srv import Trigger
 
 from softtrack.geometry import polygon_jaccard
 from softtrack.msg import ActiveConstraint
-from softtrack.srv import SetConstraint
+from softtrack.srv import SetConstraint, SetConstraintRequest
 from softtrack.synthetic import Motion, make_sequence
 
 FRAME_ID = "/left_frame"
@@ -136,6 +136,64 @@ class TrackerNodeTest(unittest.TestCase):
         self.assertFalse(m.valid)
         self.assertEqual(len(m.polygon), 0)
         self.stream(range(31, 45))  # the worker re-finds it
+
+    def still_frames_valid(self, index, count):
+        """Streams frame ``index`` ``count`` times (a still camera); the Jaccard indices of the
+        answers with the true polygon (0 for an answer that is not valid), one per frame."""
+        sent = self.stream([index] * count)
+        with self.lock:
+            got = [self.received.get(s.to_nsec()) for _, s in sent]
+        return [polygon_jaccard(np.array([[p.x, p.y] for p in m.polygon]), self.truth[index])
+                if m is not None and m.valid else 0.0 for m in got]
+
+    def test_2b_a_definition_the_tracker_refuses_is_refused_and_the_ac_kept(self):
+        """A 2 px^2 triangle passes the polygon checks but has no trackable points: the service
+        must say so, and the AC defined before stays valid."""
+        before = self.still_frames_valid(44, 5)
+        self.assertGreaterEqual(before[-1], 0.85, f"no good AC before the test: {before}")
+        setc = rospy.ServiceProxy("/softtrack/set_constraint", SetConstraint)
+        answer = setc([Point32(300, 150, 0), Point32(302, 150, 0), Point32(300, 152, 0)], rospy.Time(0))
+        self.assertFalse(answer.success, answer.message)
+        self.assertIn("trackable points", answer.message)
+        after = self.still_frames_valid(44, 8)
+        self.assertGreaterEqual(min(after), 0.85, f"the AC defined before was not kept: Jaccard {after}")
+
+    def test_2c_a_stamp_newer_than_the_newest_image_is_refused(self):
+        stamp = self.publish(self.frames[44])
+        time.sleep(0.5)
+        setc = rospy.ServiceProxy("/softtrack/set_constraint", SetConstraint)
+        answer = setc([Point32(x, y, 0) for x, y in self.truth[44]], stamp + rospy.Duration(0.5))
+        self.assertFalse(answer.success, answer.message)
+        self.assertIn("newer than the newest image", answer.message)
+        after = self.still_frames_valid(44, 5)
+        self.assertGreaterEqual(min(after), 0.85, f"the AC defined before was not kept: Jaccard {after}")
+
+    def test_2d_a_million_vertices_are_refused_without_reading_them(self):
+        """The node's request type reads the polygon's length before its vertices; a call with a
+        million vertices is refused by that count (its time is printed, not asserted)."""
+        import io
+
+        from softtrack.ros.constraint_request import BoundedSetConstraintRequest
+
+        big = [Point32(float(i % 600), float(i % 300), 0.0) for i in range(1_000_000)]
+        wire = io.BytesIO()
+        SetConstraintRequest(big, rospy.Time(12, 34)).serialize(wire)
+        req = BoundedSetConstraintRequest().deserialize(wire.getvalue())
+        self.assertEqual((req.vertices_given, len(req.polygon), req.stamp), (1_000_000, 0, rospy.Time(12, 34)))
+        small = io.BytesIO()
+        SetConstraintRequest(big[:5], rospy.Time(5, 6)).serialize(small)
+        req = BoundedSetConstraintRequest().deserialize(small.getvalue())
+        self.assertEqual((req.vertices_given, len(req.polygon), req.polygon[3].x), (5, 5, 3.0))
+
+        setc = rospy.ServiceProxy("/softtrack/set_constraint", SetConstraint)
+        t0 = time.monotonic()
+        answer = setc(big, rospy.Time(0))
+        rospy.loginfo("tracker_node_test: 1,000,000 vertices refused in %.2f s (call and transfer "
+                      "included)", time.monotonic() - t0)
+        self.assertFalse(answer.success)
+        self.assertIn("1000000 vertices", answer.message)
+        after = self.still_frames_valid(44, 3)
+        self.assertGreaterEqual(min(after), 0.85, f"the AC defined before was not kept: Jaccard {after}")
 
     def test_3_survives_malformed_images(self):
         before = self.node_stats()

@@ -51,6 +51,7 @@ import sys
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -68,16 +69,15 @@ from softtrack.msg import ActiveConstraint
 from softtrack.overlay import draw_overlay
 from softtrack.priority import lower_current_thread
 from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
+from softtrack.ros.constraint_request import MAX_VERTICES, BoundedSetConstraint
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.reinit_pacing import ReinitPacing
-from softtrack.srv import SetConstraint, SetConstraintResponse
+from softtrack.srv import SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
 # it once the services and the watchdog are up, so that a restarted node answers sooner
 FrameError = Tracker = None
 
-#: the most vertices a service call may define (larger is refused: bounded work per frame)
-MAX_VERTICES = 256
 #: recent frames kept so that a polygon drawn on an older frame can be applied where it was drawn
 FRAME_HISTORY = 25
 #: and one frame a second for a minute: a surgeon takes a while to draw (bounded memory: ~40 MB at
@@ -160,6 +160,44 @@ class Mailbox:
             return item, skipped
 
 
+class DefinitionRefused(ValueError):
+    """A set_constraint definition that cannot be made; the message says why, in one line."""
+
+
+@dataclass
+class PreparedDefinition:
+    """A service definition checked and persisted, waiting for the processing thread: its own
+    tracker, initialized on the frame the polygon was drawn on."""
+    polygon: np.ndarray
+    stamp: rospy.Time  #: of the frame it was drawn on
+    via_keyframe: bool  #: drawn on an older keyframe: re-found by re-initialization, not tracked
+    tracker: object  #: a Tracker
+    result: object  #: the TrackResult of its init()
+    size: tuple  #: (width, height)
+
+
+def drawn_message(stamp, newest, history, keyframes):
+    """The kept image a polygon of ``stamp`` was drawn on, and whether it is a keyframe standing
+    for it (within KEYFRAME_PERIOD); the newest image for no stamp.  Raises DefinitionRefused for a
+    stamp newer than the newest image (``newest``) or one no longer kept."""
+    if stamp is None:
+        if not history:
+            raise DefinitionRefused("no image received yet: the polygon cannot be checked")
+        return history[-1][1], False
+    if newest is not None and stamp > newest:
+        # a polygon is drawn on an image the surgeon saw: one the node has received
+        raise DefinitionRefused(f"stamp {stamp.to_sec():.6f} is newer than the newest image "
+                                f"({newest.to_sec():.6f})")
+    exact = [m for s, m in history if s == stamp]
+    if exact:
+        return exact[-1], False
+    near = min(((abs((s - stamp).to_sec()), i) for i, (s, _) in enumerate(keyframes)), default=None)
+    if near is not None and near[0] <= KEYFRAME_PERIOD:
+        return keyframes[near[1]][1], True
+    raise DefinitionRefused(f"unknown stamp {stamp.to_sec():.6f}: not among the frames of the last "
+                            f"{KEYFRAMES * KEYFRAME_PERIOD:.0f} s")
+
+
 class TrackerNode:
     def __init__(self):
         self.config = config_from_params()
@@ -169,6 +207,8 @@ class TrackerNode:
         self.history_lock = threading.Lock()  # guards the received-image history
         self.pending_polygon = None  # (polygon, stamp or None, source) to apply on the next frame
         self.pending_restore = None  # a persisted definition to restore on the next frame
+        self.pending_prepared = None  # a PreparedDefinition from the service, for the next frame
+        self.define_lock = threading.Lock()  # one service definition at a time
         # every received image (not only the processed ones: the mailbox drops some), as messages,
         # decoded only when a polygon was drawn on one of them
         self.history = deque(maxlen=FRAME_HISTORY)  # (stamp, Image message)
@@ -209,7 +249,7 @@ class TrackerNode:
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 rospy.logerr("softtrack: ~initial_polygon unusable (%s); waiting for set_constraint", exc)
         # the services only once the persisted definition is queued: a call wins over it
-        rospy.Service("~set_constraint", SetConstraint, self.on_set_constraint)
+        rospy.Service("~set_constraint", BoundedSetConstraint, self.on_set_constraint)
         rospy.Service("~force_reinit", Trigger, self.on_force_reinit)
         self.mailbox = Mailbox()
         self.reinit_pacing = ReinitPacing(number_param("~yield_to_reinit", 1.0, float, 0.0))
@@ -236,7 +276,7 @@ class TrackerNode:
             size = rospy.get_param("~warm_up_size", [640, 360])  # warm_up refuses a bad one (ValueError)
             rospy.loginfo("softtrack: tracker warmed up in %.2f s", warm_up(self.config, size))
         self.tracker = Tracker(self.config)
-        rospy.on_shutdown(self.tracker.close)
+        rospy.on_shutdown(lambda: self.tracker.close())  # the one in use then (a definition replaces it)
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
         start_periodic("softtrack: diagnostics", 1.0, self.publish_diagnostics)
@@ -245,29 +285,56 @@ class TrackerNode:
 
     # ------------------------------------------------------------------ services
     def on_set_constraint(self, req):
+        """Answers success only once the definition is durable: checked as the tracker checks it
+        (a refusal keeps the AC in use) and written to ~state_dir, fsynced (a crash right after the
+        answer restores it).  Frames are tracked meanwhile: the work is done in this thread, and
+        the processing thread takes the prepared tracker on its next frame."""
+        if req.vertices_given > MAX_VERTICES:  # its vertices were not even read
+            return SetConstraintResponse(False, f"polygon has {req.vertices_given} vertices; at most {MAX_VERTICES}")
         pts = [(p.x, p.y) for p in req.polygon]
-        if len(pts) > MAX_VERTICES:
-            return SetConstraintResponse(False, f"polygon has {len(pts)} vertices; at most {MAX_VERTICES}")
-        with self.lock:
-            size = self.size
-            stamp = None if req.stamp.is_zero() else req.stamp
-            with self.history_lock:
-                recent = [s for s, _ in self.history]
-                keys = [s for s, _ in self.keyframes]
-            if stamp is not None and stamp not in recent and not any(
-                    abs((stamp - k).to_sec()) <= KEYFRAME_PERIOD for k in keys):
-                return SetConstraintResponse(False, f"unknown stamp {stamp.to_sec():.6f}: not among the "
-                                                    f"frames of the last {KEYFRAMES * KEYFRAME_PERIOD:.0f} s")
+        with self.define_lock:  # the definition persisted last is the one applied last
+            try:
+                prepared = self.prepare_definition(pts, None if req.stamp.is_zero() else req.stamp)
+            except DefinitionRefused as exc:
+                return SetConstraintResponse(False, str(exc))
+            with self.lock:
+                replaced, self.pending_prepared = self.pending_prepared, prepared
+                self.pending_polygon = None  # the surgeon's new polygon replaces a queued one
+                self.pending_restore = None  # and the persisted one
+            if replaced is not None:
+                replaced.tracker.close()
+        return SetConstraintResponse(True, f"active constraint of {len(prepared.polygon)} vertices accepted")
+
+    def prepare_definition(self, pts, stamp) -> PreparedDefinition:
+        """Everything that can refuse a service definition, cheap checks first: the stamp, the
+        polygon, the tracker's own initialization on the frame it was drawn on (e.g. too few
+        trackable points inside), then the write to ~state_dir.  Raises DefinitionRefused."""
+        size = self.size
         if size is None:
-            return SetConstraintResponse(False, "no image received yet: the polygon cannot be checked")
+            raise DefinitionRefused("no image received yet: the polygon cannot be checked")
+        with self.history_lock:
+            history, keyframes, newest = list(self.history), list(self.keyframes), self.last_stamp
+        msg, via_keyframe = drawn_message(stamp, newest, history, keyframes)
         try:
             poly = validate_polygon(pts, size, MAX_VERTICES)
         except PolygonError as exc:
-            return SetConstraintResponse(False, str(exc))
-        with self.lock:
-            self.pending_polygon = (poly, stamp, "service")
-            self.pending_restore = None  # the surgeon's new polygon replaces the persisted one
-        return SetConstraintResponse(True, f"active constraint of {len(poly)} vertices accepted")
+            raise DefinitionRefused(str(exc)) from None
+        drawn = self.decoded(msg, size)
+        if drawn is None:
+            raise DefinitionRefused("the image the polygon was drawn on is unusable (another size or "
+                                    "a bad encoding)")
+        tracker = Tracker(self.config)
+        try:
+            result = tracker.init(drawn, poly)
+            self.persist_now(poly, drawn, "service")
+        except (PolygonError, FrameError) as exc:
+            tracker.close()
+            raise DefinitionRefused(str(exc)) from None
+        except OSError as exc:
+            tracker.close()
+            raise DefinitionRefused(f"not persisted in {self.store.directory} ({exc}); the active "
+                                    f"constraint in use is kept") from None
+        return PreparedDefinition(poly, msg.header.stamp, via_keyframe, tracker, result, size)
 
     def on_force_reinit(self, _req):
         with self.lock:
@@ -411,8 +478,16 @@ class TrackerNode:
             restore, self.pending_restore = (self.pending_restore, None) if pending is None else (None, None)
             with self.history_lock:
                 jumped, self.time_jumped = self.time_jumped, False
+            prepared, self.pending_prepared = self.pending_prepared, None
+            if prepared is not None and prepared.size != size:
+                prepared.tracker.close()
+                prepared = None
+                rospy.logerr("softtrack: the image size changed since set_constraint: that definition "
+                             "is dropped (a restart would restore it rescaled)")
             try:
-                if pending is not None:
+                if prepared is not None:
+                    result = self.adopt(prepared, msg, frame, jumped)
+                elif pending is not None:
                     result = self.define(pending, msg, frame)
                     if result is None:
                         return
@@ -495,6 +570,33 @@ class TrackerNode:
         self.persist(poly, current_frame, source)
         return result
 
+    def adopt(self, prepared: PreparedDefinition, current_msg, current_frame, jumped: bool):
+        """Makes a service definition the AC: its tracker, initialized on the frame the polygon was
+        drawn on, replaces the node's and is brought to the current frame, by tracking through the
+        kept frames since, or by re-initialization (from an older keyframe, or across a time jump).
+        It is already persisted."""
+        old, self.tracker = self.tracker, prepared.tracker
+        old.close()
+        current_stamp = current_msg.header.stamp
+        if prepared.via_keyframe or jumped or current_stamp < prepared.stamp:
+            self.tracker.force_reinit()
+            result = self.tracker.update(current_frame)
+        elif current_stamp == prepared.stamp:
+            result = prepared.result
+        else:
+            with self.history_lock:
+                later = [m for s, m in self.history if prepared.stamp < s < current_stamp]
+            for m in later:
+                f = self.decoded(m, prepared.size)
+                if f is not None:
+                    self.tracker.update(f)
+            result = self.tracker.update(current_frame)
+        self.defined = True
+        rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.2f s old%s",
+                      len(prepared.polygon), (current_stamp - prepared.stamp).to_sec(),
+                      "; re-finding it now" if prepared.via_keyframe else "")
+        return result
+
     # ------------------------------------------------------------------ persistence
     def restored_definition(self):
         """The persisted AC to restore at start-up, or None (a bad state file: one error line)."""
@@ -534,6 +636,15 @@ class TrackerNode:
         self.defined = True
         rospy.loginfo("softtrack: persisted active constraint restored; re-finding it in the current view")
         return True
+
+    def persist_now(self, poly, frame, source) -> None:
+        """Writes the definition to ~state_dir before returning (files and directory fsynced, see
+        ConstraintStore.save); a background write of an earlier definition not yet made is
+        superseded.  Raises OSError."""
+        with self.save_lock:
+            self.save_seq += 1
+            path = self.store.save(np.array(poly, float), frame, self.session, source)
+        rospy.loginfo("softtrack: active constraint persisted in %s", path)
 
     def persist(self, poly, frame, source):
         """Writes the definition to ~state_dir in the background (the frame keeps its budget);
