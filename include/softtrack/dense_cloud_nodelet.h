@@ -33,6 +33,7 @@
 
 #include "softtrack/DenseCloudConfig.h"
 #include "softtrack/disparity_to_cloud.h"
+#include "softtrack/input_checks.h"
 #include "softtrack/matching_process.h"
 
 namespace softtrack
@@ -59,10 +60,10 @@ private:
   /// A fresh synchronizer (no queued messages); the caller holds sync_mutex_ (or is onInit).
   void resetSynchronizer();
   /// Every input message: counted, then given to the synchronizer (input 0 left image, 1 right
-  /// image, 2 left camera_info, 3 right camera_info); a stamp older than that input's previous one
-  /// resets the synchronizer first.
+  /// image, 2 left camera_info, 3 right camera_info; `publisher` its node, "" when unknown); a stamp
+  /// older than that input's previous one resets the synchronizer first.
   template <int Input, class Message>
-  void onInput(const boost::shared_ptr<const Message>& msg);
+  void onInput(const boost::shared_ptr<const Message>& msg, const std::string& publisher);
   /// The left synchronizer's callback (under sync_mutex_): queues the pair for onLeftPair.
   void leftPairCallback(const sensor_msgs::ImageConstPtr& image, const sensor_msgs::CameraInfoConstPtr& info);
   /// A left image and its camera_info: rectified and published at once, in the callback's thread,
@@ -126,7 +127,9 @@ private:
 
   // ROS interfaces.
   std::shared_ptr<image_transport::ImageTransport> image_transport_;
-  image_transport::SubscriberFilter left_image_sub_, right_image_sub_;
+  image_transport::SubscriberFilter left_image_sub_, right_image_sub_;  // a transport other than raw
+  // the raw transport (the default) directly: its message events name the publisher
+  message_filters::Subscriber<Image> left_raw_sub_, right_raw_sub_;
   message_filters::Subscriber<CameraInfo> left_info_sub_, right_info_sub_;
   std::shared_ptr<message_filters::Synchronizer<ApproximatePolicy>> approximate_sync_filter_;
   std::shared_ptr<message_filters::Synchronizer<ExactPolicy>> exact_sync_filter_;
@@ -205,8 +208,7 @@ private:
   std::mutex stats_mutex_;
   std::array<std::atomic<uint64_t>, 4> received_{};  // per input, as onInput numbers them
   std::array<std::atomic<uint64_t>, 4> lost_before_callback_{};  // header.seq gaps, per input
-  std::array<uint32_t, 4> last_seq_{};  // guarded by sync_mutex_
-  std::array<bool, 4> seq_seen_{};
+  std::array<SeqGaps, 4> seq_gaps_;  // guarded by sync_mutex_
   uint64_t synchronizer_resets_ = 0;
   std::set<std::string> noted_frame_pairs_;  // left/right camera_info frame ids logged (worker thread)
   std::atomic<uint64_t> synchronized_sets_{ 0 };

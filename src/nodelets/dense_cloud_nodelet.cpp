@@ -156,14 +156,23 @@ void DenseCloudNodelet::onInit()
   resetSynchronizer();
   // The inputs reach the synchronizer through onInput, which counts them (they tell which stream
   // is missing when nothing synchronizes) and resets the synchronizer when a stamp goes back.
+  // Where roscpp delivers the message event, it names the publisher (the raw image transport, the
+  // camera_info): seq gaps are counted per publisher. image_transport's other transports give the
+  // message alone: their publishers count as one.
+  using ImageEvent = ros::MessageEvent<const Image>;
+  using InfoEvent = ros::MessageEvent<const CameraInfo>;
+  left_raw_sub_.registerCallback(boost::function<void(const ImageEvent&)>(
+      [this](const ImageEvent& event) { onInput<0>(event.getMessage(), event.getPublisherName()); }));
+  right_raw_sub_.registerCallback(boost::function<void(const ImageEvent&)>(
+      [this](const ImageEvent& event) { onInput<1>(event.getMessage(), event.getPublisherName()); }));
   left_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
-      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<0>(msg); }));
+      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<0>(msg, ""); }));
   right_image_sub_.registerCallback(boost::function<void(const sensor_msgs::ImageConstPtr&)>(
-      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<1>(msg); }));
-  left_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
-      [this](const sensor_msgs::CameraInfoConstPtr& msg) { onInput<2>(msg); }));
-  right_info_sub_.registerCallback(boost::function<void(const sensor_msgs::CameraInfoConstPtr&)>(
-      [this](const sensor_msgs::CameraInfoConstPtr& msg) { onInput<3>(msg); }));
+      [this](const sensor_msgs::ImageConstPtr& msg) { onInput<1>(msg, ""); }));
+  left_info_sub_.registerCallback(boost::function<void(const InfoEvent&)>(
+      [this](const InfoEvent& event) { onInput<2>(event.getMessage(), event.getPublisherName()); }));
+  right_info_sub_.registerCallback(boost::function<void(const InfoEvent&)>(
+      [this](const InfoEvent& event) { onInput<3>(event.getMessage(), event.getPublisherName()); }));
 
   reconfigure_server_ =
       std::make_shared<dynamic_reconfigure::Server<DenseCloudConfig>>(reconfigure_mutex_, private_nh);
@@ -236,19 +245,16 @@ void DenseCloudNodelet::resetSynchronizer()
 }
 
 template <int Input, class Message>
-void DenseCloudNodelet::onInput(const boost::shared_ptr<const Message>& msg)
+void DenseCloudNodelet::onInput(const boost::shared_ptr<const Message>& msg, const std::string& publisher)
 {
   ++received_[Input];
   std::vector<std::pair<sensor_msgs::ImageConstPtr, sensor_msgs::CameraInfoConstPtr>> left_pairs;
   {
     std::lock_guard<std::mutex> lock(sync_mutex_);
     // roscpp numbers each message it publishes: a gap is messages lost before this callback (the
-    // subscriber's queue under overload), which nothing else would count
-    const uint32_t seq = msg->header.seq;
-    if (seq_seen_[Input] && seq > last_seq_[Input] && seq - last_seq_[Input] <= 100000u)
-      lost_before_callback_[Input] += seq - last_seq_[Input] - 1;
-    last_seq_[Input] = seq;
-    seq_seen_[Input] = true;
+    // subscriber's queue under overload), which nothing else would count; per publisher, as each
+    // numbers its own
+    lost_before_callback_[Input] += seq_gaps_[Input].add(publisher, msg->header.seq);
     const ros::Time stamp = msg->header.stamp;
     if (stamp < last_input_stamps_[Input])
     {
@@ -454,6 +460,8 @@ void DenseCloudNodelet::connectCallback()
   {
     left_image_sub_.unsubscribe();
     right_image_sub_.unsubscribe();
+    left_raw_sub_.unsubscribe();
+    right_raw_sub_.unsubscribe();
     left_info_sub_.unsubscribe();
     right_info_sub_.unsubscribe();
     subscribed_ = false;
@@ -463,8 +471,16 @@ void DenseCloudNodelet::connectCallback()
   {
     ros::NodeHandle& nh = getNodeHandle();
     const image_transport::TransportHints hints("raw", ros::TransportHints(), getPrivateNodeHandle());
-    left_image_sub_.subscribe(*image_transport_, "left/image_raw", queue_size_, hints);
-    right_image_sub_.subscribe(*image_transport_, "right/image_raw", queue_size_, hints);
+    if (hints.getTransport() == "raw")
+    {
+      left_raw_sub_.subscribe(nh, "left/image_raw", queue_size_);
+      right_raw_sub_.subscribe(nh, "right/image_raw", queue_size_);
+    }
+    else
+    {
+      left_image_sub_.subscribe(*image_transport_, "left/image_raw", queue_size_, hints);
+      right_image_sub_.subscribe(*image_transport_, "right/image_raw", queue_size_, hints);
+    }
     left_info_sub_.subscribe(nh, "left/camera_info", queue_size_);
     right_info_sub_.subscribe(nh, "right/camera_info", queue_size_);
     subscribed_ = true;

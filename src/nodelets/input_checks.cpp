@@ -63,6 +63,24 @@ std::string checkCameraInfo(const sensor_msgs::CameraInfo& info, bool rectified,
       return prefix + "non-finite value " + bad;
   if (info.P[8] != 0.0 || info.P[9] != 0.0 || info.P[10] != 1.0 || info.P[11] != 0.0)
     return prefix + "projection P's last row is not [0 0 1 0] (an uncalibrated camera has P = 0)";
+  // P = [fx 0 cx Tx; 0 fy cy Ty; 0 0 1 0] is the camera of the rectified image, whether we rectify
+  // (raw input) or not: fx = fy = 0 rectified every pixel from one point (an all-black image, published
+  // without a word), a negative fx mirrored the image. A size of 0 is left to the size check.
+  if (!(info.P[0] > 0.0) || !(info.P[5] > 0.0))
+  {
+    std::ostringstream why;
+    why << prefix << "projection P has a zero or negative focal length (fx " << info.P[0] << ", fy " << info.P[5]
+        << ")";
+    return why.str();
+  }
+  if ((info.width > 0 && !(info.P[2] >= 0.0 && info.P[2] < info.width)) ||
+      (info.height > 0 && !(info.P[6] >= 0.0 && info.P[6] < info.height)))
+  {
+    std::ostringstream why;
+    why << prefix << "projection P's principal point (" << info.P[2] << ", " << info.P[6] << ") is outside the "
+        << info.width << "x" << info.height << " image";
+    return why.str();
+  }
   if (info.binning_x > 1 || info.binning_y > 1)
     return prefix + "binning is not supported";
   const bool no_roi = info.roi.x_offset == 0 && info.roi.y_offset == 0 &&
@@ -120,6 +138,23 @@ std::string checkRectifiedPair(const sensor_msgs::CameraInfo& left, const sensor
     return why.str();
   }
   return "";
+}
+
+uint32_t SeqGaps::add(const std::string& publisher, uint32_t seq)
+{
+  auto known = last_seq_.find(publisher);
+  if (known == last_seq_.end())
+  {
+    if (last_seq_.size() >= kMaxPublishers)
+      last_seq_.clear();
+    last_seq_.emplace(publisher, seq);
+    return 0;
+  }
+  const uint32_t last = known->second;
+  known->second = seq;
+  if (seq <= last || seq - last > kMaxGap)
+    return 0;
+  return seq - last - 1;
 }
 
 double stampSpread(const ros::Time& left_image, const ros::Time& right_image, const ros::Time& left_info,

@@ -111,6 +111,51 @@ TEST(CameraInfoChecks, RefusesAnUncalibratedCamera)
   EXPECT_TRUE(mentions(softtrack::checkCameraInfo(mirrored, false, "left"), "not a rotation"));
 }
 
+TEST(CameraInfoChecks, RefusesAProjectionThatIsNoCamera)
+{
+  // P = [fx 0 cx Tx; 0 fy cy Ty; 0 0 1 0] is the rectified image's camera, raw or rectified input:
+  // fx = fy = 0 rectified to an all-black image, a negative fx mirrored it.
+  struct Case
+  {
+    const char* what;
+    int index;
+    double value;
+  };
+  for (const Case& c : { Case{ "zero fx", 0, 0.0 }, Case{ "negative fx", 0, -500.0 }, Case{ "zero fy", 5, 0.0 },
+                         Case{ "negative fy", 5, -500.0 }, Case{ "cx left of the image", 2, -0.5 },
+                         Case{ "cx at the width", 2, 640.0 }, Case{ "cx far right", 2, 1e6 },
+                         Case{ "cy above the image", 6, -1.0 }, Case{ "cy at the height", 6, 480.0 } })
+    for (bool rectified : { false, true })
+      for (bool right : { false, true })
+      {
+        auto info = goodInfo(right);
+        info.P[c.index] = c.value;
+        const std::string why = softtrack::checkCameraInfo(info, rectified, right ? "right" : "left");
+        EXPECT_TRUE(mentions(why, "projection P")) << c.what << (rectified ? " rectified" : " raw") << ": '"
+                                                    << why << "'";
+        EXPECT_TRUE(mentions(why, right ? "right camera_info" : "left camera_info")) << why;
+      }
+  auto both_zero = goodInfo();  // the case as it came: fx = fy = 0, the rest a calibration
+  both_zero.P[0] = both_zero.P[5] = 0.0;
+  EXPECT_TRUE(mentions(softtrack::checkCameraInfo(both_zero, true, "left"), "focal length"));
+  auto off = goodInfo();
+  off.P[2] = 700.0;
+  EXPECT_TRUE(mentions(softtrack::checkCameraInfo(off, true, "left"), "principal point"));
+  // the principal point anywhere in the image is a camera (the edges included)
+  for (double cx : { 0.0, 639.9 })
+    for (double cy : { 0.0, 479.9 })
+    {
+      auto edge = goodInfo();
+      edge.P[2] = cx;
+      edge.P[6] = cy;
+      EXPECT_EQ(softtrack::checkCameraInfo(edge, false, "left"), "") << cx << ", " << cy;
+    }
+  // a camera_info without a size is refused as a size mismatch by the nodelet, not here
+  auto no_size = goodInfo();
+  no_size.width = no_size.height = 0;
+  EXPECT_EQ(softtrack::checkCameraInfo(no_size, true, "left"), "");
+}
+
 TEST(CameraInfoChecks, RefusesWhatRectificationCannotHandle)
 {
   auto model = goodInfo();
@@ -159,6 +204,36 @@ TEST(ImageLayoutChecks, StepAndDataMustHoldTheImage)
   // 2^31 x 3 bytes and 2^31 x 2^31 overflow 32 bits: the check must still refuse them.
   EXPECT_NE(softtrack::checkImageLayout(image(1u << 31, 2, "bgr8", 0, 16)), "");
   EXPECT_NE(softtrack::checkImageLayout(image(4, 1u << 31, "mono8", 1u << 31, 16)), "");
+}
+
+TEST(SeqGaps, CountsEachPublishersGapsOnItsOwn)
+{
+  softtrack::SeqGaps gaps;
+  uint64_t lost = 0;
+  // the camera at seq 1000.., a second publisher from 0, interleaved: nothing is lost
+  for (uint32_t i = 0; i < 45; ++i)
+  {
+    lost += gaps.add("/camera", 1000 + i);
+    lost += gaps.add("/intruder", i);
+  }
+  EXPECT_EQ(lost, 0u);
+  EXPECT_EQ(gaps.add("/camera", 1045 + 3), 3u);  // three of the camera's own messages lost
+  EXPECT_EQ(gaps.add("/intruder", 45), 0u);
+  EXPECT_EQ(gaps.add("/camera", 5), 0u);    // restarted: its numbers start again
+  EXPECT_EQ(gaps.add("/camera", 7), 1u);
+  EXPECT_EQ(gaps.add("/camera", 7), 0u);    // a repeat
+  EXPECT_EQ(gaps.add("/camera", 7 + softtrack::SeqGaps::kMaxGap + 1), 0u);  // no count of lost messages
+  EXPECT_EQ(gaps.add("", 10), 0u);  // no connection header (an in-process publisher)
+  EXPECT_EQ(gaps.add("", 12), 1u);
+}
+
+TEST(SeqGaps, ForgetsPublishersBeyondItsBound)
+{
+  softtrack::SeqGaps gaps;
+  for (uint32_t i = 0; i < 10 * softtrack::SeqGaps::kMaxPublishers; ++i)
+    EXPECT_EQ(gaps.add("/anonymous_" + std::to_string(i), 500), 0u);
+  EXPECT_EQ(gaps.add("/camera", 1), 0u);
+  EXPECT_EQ(gaps.add("/camera", 3), 1u);
 }
 
 TEST(StampChecks, SpreadOfTheFourStamps)

@@ -11,6 +11,7 @@ pipeline goes on from the new stamps.
 """
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -120,6 +121,9 @@ class NodeletFaultsTest(unittest.TestCase):
         rospy.Subscriber(NS + "points2", PointCloud2, cls.keep(cls.clouds), queue_size=20, buff_size=2 ** 24)
         rospy.Subscriber(NS + "constraint_points", PointCloud2, cls.keep(cls.constraint_points),
                          queue_size=20, buff_size=2 ** 24)
+        cls.rect_stamps = set()  # stamps (ns) of the rectified left images (the images not kept)
+        rospy.Subscriber(NS + "left/image_rect_color", Image,
+                         lambda m: cls.rect_stamps.add(m.header.stamp.to_nsec()), queue_size=20, buff_size=2 ** 24)
         deadline = time.time() + 30.0
         while time.time() < deadline and not (
                 all(p.get_num_connections() for name, p in cls.pub.items())
@@ -512,6 +516,100 @@ class NodeletFaultsTest(unittest.TestCase):
         new_pid = int(self.wait_counter("dense cloud", "matching process", 0))
         self.assertNotIn(new_pid, (0, pid))
         self.assert_manager_alive("matching process killed")
+
+    def test_7_projection_that_is_no_camera(self):
+        """A camera_info whose P is no camera (fx = fy = 0, a negative fx, the principal point outside
+        the image) is refused as a zero K is: counted, no cloud, no rectified left image (fx = fy =
+        0 used to give an all-black one, a negative fx a mirrored one)."""
+        self.assertIsNotNone(self.good_cloud(30.0), "no cloud for the valid plane")
+        w, h = self.size
+
+        def with_p(stamp, right, changes):
+            msg = info_msg(stamp, right, w, h)
+            values = list(msg.P)
+            for i, v in changes.items():
+                values[i] = v
+            msg.P = values
+            return msg
+
+        cases = [  # P = [fx 0 cx Tx; 0 fy cy Ty; 0 0 1 0]
+            ("fx = fy = 0", {0: 0.0, 5: 0.0}),
+            ("negative fx", {0: -FOCAL_PX}),
+            ("cx outside the image", {2: float(w) + 10.0}),
+            ("cy outside the image", {6: -1.0}),
+        ]
+        failures = []
+        for name, changes in cases:
+            dropped = self.counter("dense cloud", "dropped: invalid camera_info")
+            refused = self.counter("dense cloud", "left image refused: invalid camera_info")
+            bad = self.publish_bad(lambda s: dict(left_info=with_p(s, False, changes),
+                                                  right_info=with_p(s, True, changes)))
+            cloud = self.good_cloud()
+            if self.wait_counter("dense cloud", "dropped: invalid camera_info", dropped) <= dropped:
+                failures.append("%s: no pair counted under 'dropped: invalid camera_info'" % name)
+            if self.wait_counter("dense cloud", "left image refused: invalid camera_info", refused) <= refused:
+                failures.append("%s: no left image counted as refused" % name)
+            with self.lock:
+                leaked_clouds = [s for s in bad if s in self.clouds]
+                leaked_images = [s for s in bad if s in self.rect_stamps]
+            if leaked_clouds or leaked_images:
+                failures.append("%s: gave %d clouds and %d rectified left images"
+                                % (name, len(leaked_clouds), len(leaked_images)))
+            if cloud is None:
+                failures.append("%s: no cloud from the valid pairs after it" % name)
+            elif cloud.header.stamp.to_nsec() not in self.rect_stamps:  # else the check above sees nothing
+                failures.append("%s: no rectified left image for a valid pair after it" % name)
+            self.assert_manager_alive(name)
+        self.assertFalse(failures, "\n".join(failures))
+
+    def test_8_second_publisher_loses_nothing(self):
+        """Another node publishing on the left image topic (its own header.seq from 0, interleaved
+        with the camera's) is no loss: 'lost before the callback' counted 990 from about 45 such
+        messages when the numbers of both publishers were read as one sequence."""
+        self.assertIsNotNone(self.good_cloud(30.0), "no cloud for the valid plane")
+        key = "lost before the callback: left images"
+        time.sleep(1.5)  # the diagnostics of what came before
+        before = self.counter("dense cloud", key)
+        injected = 45
+        intruder = subprocess.Popen([sys.executable, "-c", SECOND_PUBLISHER, NS + "left/image_raw", str(injected)])
+        try:
+            self.good_cloud(seconds=1.0)  # the camera goes on meanwhile
+            deadline = time.time() + 20.0
+            while intruder.poll() is None and time.time() < deadline:
+                self.publish_set(rospy.Time.now())
+                time.sleep(1.0 / RATE_HZ)
+            self.assertEqual(intruder.wait(timeout=10.0), 0, "the second publisher failed")
+            self.assertIsNotNone(self.good_cloud(), "no cloud after the second publisher")
+        finally:
+            if intruder.poll() is None:
+                intruder.kill()
+        time.sleep(2.5)  # two diagnostics periods
+        lost = self.counter("dense cloud", key) - before
+        rospy.loginfo("nodelet faults: %d messages of a second publisher: %d counted as lost", injected, lost)
+        # a few may really be lost on a loaded machine (queues of 5); the interleaving gave hundreds
+        self.assertLessEqual(lost, 5, "%d of the camera's left images counted lost after %d messages of a "
+                                      "second publisher" % (lost, injected))
+        self.assert_manager_alive("a second publisher")
+
+
+#: a second node on a topic: argv topic, count; empty images (their own seq from 0) at 20 Hz
+SECOND_PUBLISHER = """
+import sys, time
+import rospy
+from sensor_msgs.msg import Image
+rospy.init_node("second_publisher", anonymous=True, disable_signals=True)
+pub = rospy.Publisher(sys.argv[1], Image, queue_size=50)
+deadline = time.time() + 10.0
+while pub.get_num_connections() == 0 and time.time() < deadline:
+    time.sleep(0.05)
+time.sleep(0.5)
+for _ in range(int(sys.argv[2])):
+    msg = Image()
+    msg.header.stamp, msg.header.frame_id, msg.encoding = rospy.Time.now(), "intruder", "bgr8"
+    pub.publish(msg)
+    time.sleep(0.05)
+time.sleep(0.5)
+"""
 
 
 if __name__ == "__main__":

@@ -72,6 +72,7 @@ from softtrack.ros.ac_state import ConstraintStore, StateError, fit_to_size
 from softtrack.ros.constraint_request import MAX_VERTICES, BoundedSetConstraint
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.reinit_pacing import ReinitPacing
+from softtrack.ros.seq_gaps import SeqGaps, publisher_of
 from softtrack.srv import SetConstraintResponse
 
 # softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
@@ -229,7 +230,7 @@ class TrackerNode:
         self.pub_overlay = rospy.Publisher("~overlay", Image, queue_size=1)
         self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
         self.last_stamp = None  # of the last received image, to see time jump back
-        self.last_seq = None  # its header.seq, to count the frames lost on the way
+        self.seq_gaps = SeqGaps()  # its header.seq per publisher, to count the frames lost on the way
         self.time_jumped = False  # set by the subscriber, acted on by the processing thread
 
         self.session = str(rospy.get_param("/run_id", ""))
@@ -358,11 +359,9 @@ class TrackerNode:
                 self.time_jumped = True
             self.last_stamp = stamp
             # roscpp numbers each message it publishes: a gap is frames lost before this callback
-            # (rospy's queue of one, the publisher's queue), which nothing else would count
-            seq = msg.header.seq
-            if self.last_seq is not None and self.last_seq < seq <= self.last_seq + 100000:
-                self.counts["dropped_in_transport"] += seq - self.last_seq - 1
-            self.last_seq = seq
+            # (rospy's queue of one, the publisher's queue), which nothing else would count; per
+            # publisher, as each numbers its own
+            self.counts["dropped_in_transport"] += self.seq_gaps.add(publisher_of(msg), msg.header.seq)
             # the watchdog watches arrivals: a frame that takes long to process is not "no image"
             now = time.monotonic()
             if self.last_image_wall is not None:
