@@ -4,8 +4,9 @@ restores it (no ROS import: the tracker node adds the ROS side, pytest tests thi
 A definition is the polygon, the image size and the frame it was drawn on.  It is written as two
 files in the node's state directory: ``<name>-<token>.png`` (the frame, lossless) and
 ``<name>.json`` (polygon, size, the PNG's file name and SHA-256, the ROS session it was made in).
-Each file is written to a temporary name, flushed and renamed, the JSON last, so a crash leaves
-either the old definition or the new one, never a mix.  The JSON names its frame by a bare file
+Each file is written to a temporary name, fsynced and renamed, the JSON last, then the directory is
+fsynced: a crash leaves either the old definition or the new one, never a mix, and once ``save``
+has returned the new one survives even a power cut.  The JSON names its frame by a bare file
 name of that one pattern, so not even an edited state file can make the node read another file.
 """
 
@@ -72,7 +73,9 @@ class ConstraintStore:
         """Replaces the stored definition; raises OSError when the directory is not writable."""
         import cv2
 
-        ok, png = cv2.imencode(".png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        # uncompressed (still lossless, ~0.7 MB at 640x360): set_constraint answers only once this
+        # is written, and level 1 took twice as long (66 against 30 ms on the loaded 2-core machine)
+        ok, png = cv2.imencode(".png", frame, [cv2.IMWRITE_PNG_COMPRESSION, 0])
         if not ok:
             raise OSError("the frame could not be encoded as PNG")
         png = png.tobytes()

@@ -310,6 +310,7 @@ class TrackerNode:
         """Everything that can refuse a service definition, cheap checks first: the stamp, the
         polygon, the tracker's own initialization on the frame it was drawn on (e.g. too few
         trackable points inside), then the write to ~state_dir.  Raises DefinitionRefused."""
+        t0 = time.monotonic()
         size = self.size
         if size is None:
             raise DefinitionRefused("no image received yet: the polygon cannot be checked")
@@ -327,7 +328,8 @@ class TrackerNode:
         tracker = Tracker(self.config)
         try:
             result = tracker.init(drawn, poly)
-            self.persist_now(poly, drawn, "service")
+            t_checked = time.monotonic()
+            path = self.persist_now(poly, drawn, "service")
         except (PolygonError, FrameError) as exc:
             tracker.close()
             raise DefinitionRefused(str(exc)) from None
@@ -335,6 +337,8 @@ class TrackerNode:
             tracker.close()
             raise DefinitionRefused(f"not persisted in {self.store.directory} ({exc}); the active "
                                     f"constraint in use is kept") from None
+        rospy.loginfo("softtrack: active constraint persisted in %s (checked in %.0f ms, written in %.0f ms)",
+                      path, (t_checked - t0) * 1e3, (time.monotonic() - t_checked) * 1e3)
         return PreparedDefinition(poly, msg.header.stamp, via_keyframe, tracker, result, size)
 
     def on_force_reinit(self, _req):
@@ -575,7 +579,8 @@ class TrackerNode:
         kept frames since, or by re-initialization (from an older keyframe, or across a time jump).
         It is already persisted."""
         old, self.tracker = self.tracker, prepared.tracker
-        old.close()
+        # closing joins its worker, which may be busy re-initializing: not on a frame's time
+        threading.Thread(target=old.close, name="softtrack-close", daemon=True).start()
         current_stamp = current_msg.header.stamp
         if prepared.via_keyframe or jumped or current_stamp < prepared.stamp:
             self.tracker.force_reinit()
@@ -636,14 +641,13 @@ class TrackerNode:
         rospy.loginfo("softtrack: persisted active constraint restored; re-finding it in the current view")
         return True
 
-    def persist_now(self, poly, frame, source) -> None:
-        """Writes the definition to ~state_dir before returning (files and directory fsynced, see
-        ConstraintStore.save); a background write of an earlier definition not yet made is
-        superseded.  Raises OSError."""
+    def persist_now(self, poly, frame, source):
+        """Writes the definition to ~state_dir before returning its path (files and directory
+        fsynced, see ConstraintStore.save); a background write of an earlier definition not yet
+        made is superseded.  Raises OSError."""
         with self.save_lock:
             self.save_seq += 1
-            path = self.store.save(np.array(poly, float), frame, self.session, source)
-        rospy.loginfo("softtrack: active constraint persisted in %s", path)
+            return self.store.save(np.array(poly, float), frame, self.session, source)
 
     def persist(self, poly, frame, source):
         """Writes the definition to ~state_dir in the background (the frame keeps its budget);
