@@ -36,10 +36,12 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "exits_are_not_losses": False,
     "reacquire_max_area_change": 0.0,
     "max_refind_hops": 0,
+    "motion_model": "homography",
     "instrument_masking": False,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
+MOTION_MODELS = ("homography", "mls", "tps")  # softtrack.motion_model.MOTION_MODELS
 
 
 @dataclass
@@ -127,6 +129,22 @@ class TrackerConfig:
     #: trackers that leave the image are out of view, not lost: they do not count towards the
     #: failure fraction (thesis: they do, so an AC sliding out of view fails at 20 % outside)
     exits_are_not_losses: bool = True
+    #: how the AC moves with its trackers (softtrack.motion_model): "homography" (one RANSAC
+    #: homography: the thesis), or that homography as the rigid prior plus a smooth residual
+    #: displacement field so that the polygon's vertices follow the tissue's local motion: "mls"
+    #: (moving least squares, affine) or "tps" (regularised thin-plate spline). Chosen on real
+    #: frames under known non-rigid warps (tools/eval_motion_model.py: surgt_stereo left 0000 and
+    #: davinci_stereo clip 0000, 3 warps each, 120 frames, realtime): mean Jaccard homography 0.827
+    #: (lost once), mls 0.936, tps 0.964, against best-homography bounds of 0.928-0.948.
+    motion_model: str = "tps"
+    #: deformable models: a tracker whose residual from the homography exceeds this fraction of
+    #: the AC's size (square root of its trackers' hull area) does not vote on the field (same
+    #: scenes: 0.15 0.960, 0.25 0.964, 0.4 0.965: a bound against outliers that costs nothing)
+    deform_max_residual: float = 0.25
+    #: deformable models: the field's smoothing, "mls": the weights' softening length as a
+    #: fraction of the AC's size; "tps": the spline's regularisation (AC size units squared).
+    #: Same scenes, tps: 0.03 0.969, 0.1 0.964, 0.3 0.956, 1.0 0.942 (mls 0.04: 0.942).
+    deform_stiffness: float = 0.03
 
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when live trackers fall below this fraction of those initialized
@@ -283,6 +301,11 @@ class TrackerConfig:
         if self.reinit_method not in REINIT_METHODS:
             raise ValueError(
                 f"reinit_method must be one of {', '.join(REINIT_METHODS)}, not {self.reinit_method!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(
+                f"motion_model must be one of {', '.join(MOTION_MODELS)}, not {self.motion_model!r}")
+        if not self.deform_max_residual > 0 or not self.deform_stiffness > 0:
+            raise ValueError("deform_max_residual and deform_stiffness must be > 0")
         if not 0.05 <= self.scale <= 1.0:
             raise ValueError(f"scale must be in [0.05, 1], not {self.scale}")
         for name in ("gaussian_ksize", "lk_window", "scene_lk_window"):

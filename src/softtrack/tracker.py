@@ -32,7 +32,7 @@ from typing import Deque, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry
+from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector, shi_tomasi_corners
 from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, off_instruments, on_mask,
@@ -462,26 +462,29 @@ class Tracker:
         if live < max(cfg.min_trackers, cfg.min_homography_points) or \
                 live < cfg.min_live_fraction * (tr.n_started - len(tr.hidden_ref)):
             return False
-        h, inliers = cv2.findHomography(tr.ref_points, tr.points, cv2.RANSAC, cfg.ransac_threshold)
-        if h is None or not geometry.is_plausible_quad_warp(h, tr.ref_polygon, cfg.max_area_change):
+        motion = motion_model.fit(tr.ref_points, tr.points, cfg)
+        if motion is None or not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, cfg.max_area_change):
             return False
-        polygon = geometry.transform_points(h, tr.ref_polygon)
+        polygon = motion.move_polygon(tr.ref_polygon)
+        if not motion_model.is_fold_free(motion, tr.ref_polygon, polygon):
+            return False  # a folded or self-intersecting AC is never claimed
         area = geometry.polygon_area(polygon)
         # trackers piled on one side: their mean has left where the started trackers' mean went
-        anchor = geometry.transform_points(h, tr.ref_anchor[None])[0]
+        anchor = motion.apply(tr.ref_anchor[None])[0]
         delta = cfg.delta_area_factor * np.sqrt(area) + cfg.delta_frame_factor * np.hypot(w, hgt)
         if np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta:
             return False
-        tr.polygon, tr.h = polygon, h
+        tr.polygon, tr.h = polygon, motion.h
         self._last_area = area
         if len(tr.hidden_ref):
-            self._uncover(tr, lambda q: geometry.transform_points(h, q), instruments, p.size)
+            self._uncover(tr, motion.apply, instruments, p.size)
         if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
-            self._replenish(p, h)
+            self._replenish(p, motion)
         return True
 
-    def _replenish(self, p: Processed, h: np.ndarray) -> None:
-        """Adds corner trackers inside the current AC; their reference positions via H^-1."""
+    def _replenish(self, p: Processed, motion: motion_model.Motion) -> None:
+        """Adds corner trackers inside the current AC; their reference positions by the inverse
+        of the fitted motion."""
         tr, cfg = self._track, self.config
         mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, cfg, self._instruments(p))
         for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
@@ -494,7 +497,7 @@ class Tracker:
         if len(corners) == 0:
             return
         try:
-            ref = geometry.transform_points(np.linalg.inv(h), corners).astype(np.float32)
+            ref = motion.inverse(corners).astype(np.float32)
         except np.linalg.LinAlgError:
             return
         tr.points = np.vstack([tr.points, corners])
@@ -768,11 +771,14 @@ class _Worker:
             if track is None:
                 outcome = ReinitOutcome(None, outcome.reliability, why)
             else:
-                h, _ = cv2.findHomography(track.ref_points, track.points, cv2.RANSAC, cfg.ransac_threshold)
-                if h is None:
+                motion = motion_model.fit(track.ref_points, track.points, cfg)
+                polygon = None if motion is None else motion.move_polygon(track.ref_polygon)
+                if motion is None:
                     outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up homography failed"), None
+                elif not motion_model.is_fold_free(motion, track.ref_polygon, polygon):
+                    outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up motion folds the AC"), None
                 else:
-                    track.polygon = geometry.transform_points(h, track.ref_polygon)
+                    track.polygon = polygon
         outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, frame
         with self._cv:
             # a newer request, or a cancel, supersedes this result
