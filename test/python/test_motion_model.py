@@ -102,7 +102,8 @@ def test_outlier_tracks_do_not_vote_on_the_field():
     bad = np.zeros(len(ref), bool)
     bad[[3, 17, 40, 41, 77, 120]] = True
     thrown = cur.copy()
-    thrown[bad] += np.float32([[25, -20], [-30, 15], [20, 25], [22, 24], [-25, -25], [30, 0]])
+    # 15-17 px: within deform_max_residual, so only their disagreement gives them away
+    thrown[bad] += np.float32([[12, -9], [-14, 7], [10, 12], [11, 11], [-12, -12], [15, 0]])
     for model in motion_model.DEFORMABLE_MODELS:
         m = motion_model.fit(ref, thrown, TrackerConfig(motion_model=model))
         assert not m.inliers[bad].any()
