@@ -151,6 +151,11 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tool_distance_replay.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
+  # The tool-distance node alone, driven by the test: late points and time going back; a fresh start.
+  catkin_install_python(PROGRAMS test/rostest/tool_distance_stale_test.py test/rostest/tool_distance_start_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/tool_distance_stale.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
+  add_rostest(test/rostest/tool_distance_start.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
   # The whole pipeline (dvrk.launch, no respawn) under random malformed input on every input topic.
   catkin_install_python(PROGRAMS test/rostest/fuzz_pipeline_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})

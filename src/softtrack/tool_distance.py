@@ -1,8 +1,10 @@
 """Instrument-tip to active-constraint distance, the cue a constraint controller acts on.
 
 Pure functions (numpy/scipy, no ROS): a k-d tree over the constraint's 3D points, the closest point
-and the direction away from it, the safety level from two thresholds, and the instrument's own
-points left out (the dense cloud sees the instrument too when it is over the constraint).
+and the direction away from it, the safety level from two thresholds on a lower bound of the
+distance, the instrument's own points left out (the dense cloud sees the instrument too when it is
+over the constraint), and which constraint points may give a level at all (only those of the
+newest constraint message, when that one is valid).
 """
 
 from __future__ import annotations
@@ -15,6 +17,19 @@ from scipy.spatial import cKDTree
 
 UNKNOWN, OK, WARN, STOP = 0, 1, 2, 3
 LEVEL_NAMES = {UNKNOWN: "UNKNOWN", OK: "OK", WARN: "WARN", STOP: "STOP"}
+
+#: m, how much the measured distance can exceed the true one where that decides a level: the level
+#: is that of the lower bound ``distance - DISTANCE_ERROR`` (the tool-distance node's
+#: ~distance_error). Chosen on simulator exp2 (400 frames, seed 3) replayed as
+#: test/rostest/tool_distance_replay.test plays it (0.3x), judged against the scene's true tip-to-AC
+#: distance (docs/performance.md, "Tool distance"): away from the tissue measured - true was at most
+#: 3.6 mm (median 0.2-0.7 mm); at the touch the tissue under the jaws is hidden and its points within
+#: ~instrument_radius are left out as the instrument's, so 0.1-5 mm true measured 4.5-8.4 mm: 2.35 mm
+#: over the STOP threshold. 3 mm was the least error with no false-safe level; 4 mm keeps 1 mm over it.
+DISTANCE_ERROR = 0.004
+
+#: what the node does with the constraint points it has (points_verdict)
+USE, WAIT, REFUSE = "use", "wait", "refuse"
 
 
 @dataclass
@@ -30,11 +45,62 @@ class Assessment:
         return LEVEL_NAMES[self.level]
 
 
-def level_for(distance: float, warn: float, stop: float) -> int:
-    """STOP at or below ``stop``, WARN at or below ``warn``, OK beyond."""
+def level_for(distance: float, warn: float, stop: float, error: float = 0.0) -> int:
+    """The level of the lower bound ``distance - error`` of the true distance: STOP at or below
+    ``stop``, WARN at or below ``warn``, OK beyond. A level is a promise that the tip is at least
+    that far, so it is never chosen on the measured distance alone."""
     if not np.isfinite(distance):
         return UNKNOWN
-    return STOP if distance <= stop else WARN if distance <= warn else OK
+    bound = distance - error
+    return STOP if bound <= stop else WARN if bound <= warn else OK
+
+
+class NewestConstraint:
+    """The newest ActiveConstraint seen, by stamp (ns), not by arrival: a message stamped before it
+    (late, or from a second publisher) does not replace it; one with the same stamp does (the
+    tracker's watchdog may mark the very frame lost)."""
+
+    def __init__(self):
+        self.stamp: Optional[int] = None
+        self.valid = False
+
+    def seen(self, stamp: int, valid: bool) -> bool:
+        """Takes one message; True when it is now the newest."""
+        if self.stamp is not None and stamp < self.stamp:
+            return False
+        self.stamp, self.valid = stamp, bool(valid)
+        return True
+
+    def reset(self) -> None:
+        """Forgets it (ROS time went back: a new timeline's stamps are all older)."""
+        self.stamp, self.valid = None, False
+
+
+def points_verdict(points_stamp: Optional[int], newest: NewestConstraint, waited: float,
+                   patience: float):
+    """(USE | WAIT | REFUSE, reason): may the constraint points stamped ``points_stamp`` (ns) give
+    a level? Only the points of the newest constraint message, and only when that one is valid:
+    points of an older frame that arrive late never stand for a newer (maybe lost) constraint.
+    While the points and the newest constraint are of different frames (the points of a new
+    constraint come a few tens of ms after it) the node WAITs (publishes nothing new) for at most
+    ``patience`` s since the later of the two arrived (``waited``), then REFUSEs (UNKNOWN)."""
+    if points_stamp is None:
+        return REFUSE, "no constraint points received yet"
+    if newest.stamp is None:
+        if waited < patience:
+            return WAIT, ""
+        return REFUSE, f"no constraint message for the constraint points, for {waited:.2f} s"
+    if not newest.valid:
+        return REFUSE, "the constraint is not valid (tracker lost or re-initializing)"
+    if points_stamp == newest.stamp:
+        return USE, ""
+    if waited < patience:
+        return WAIT, ""
+    if points_stamp < newest.stamp:
+        return REFUSE, (f"no constraint points for the newest constraint, for {waited:.2f} s "
+                        f"(the newest points are {(newest.stamp - points_stamp) * 1e-9:.3f} s older)")
+    return REFUSE, (f"no constraint message for the newest constraint points, for {waited:.2f} s "
+                    f"(they are {(points_stamp - newest.stamp) * 1e-9:.3f} s newer than the newest one)")
 
 
 def outside_instrument(points: np.ndarray, tip: np.ndarray, shaft_dir: Optional[np.ndarray],
@@ -93,8 +159,9 @@ class ConstraintIndex:
 def assess(index: Optional[ConstraintIndex], tip: Optional[np.ndarray], constraint_valid: bool,
            age: float, max_age: float, warn: float, stop: float,
            shaft_dir: Optional[np.ndarray] = None, radius: float = 0.0, length: float = 0.0,
-           no_tip_reason: str = "no transform for the tip") -> Assessment:
-    """The safety assessment of one tip. UNKNOWN, never OK, whenever the answer is not known."""
+           no_tip_reason: str = "no transform for the tip", error: float = 0.0) -> Assessment:
+    """The safety assessment of one tip. UNKNOWN, never OK, whenever the answer is not known; the
+    level is that of the lower bound ``distance - error`` (level_for), the distance the measured one."""
     if index is None:
         return Assessment(UNKNOWN, "no constraint received yet")
     if not constraint_valid:
@@ -110,4 +177,4 @@ def assess(index: Optional[ConstraintIndex], tip: Optional[np.ndarray], constrai
         return Assessment(UNKNOWN, "every constraint point is on the instrument")
     d, q = found
     direction = (tip - q) / d if d > 1e-12 else np.zeros(3)
-    return Assessment(level_for(d, warn, stop), "", d, q, direction)
+    return Assessment(level_for(d, warn, stop, error), "", d, q, direction)

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from softtrack.tool_distance import (OK, STOP, UNKNOWN, WARN, ConstraintIndex, assess, level_for,
-                                     outside_instrument)
+from softtrack.tool_distance import (OK, REFUSE, STOP, UNKNOWN, USE, WAIT, WARN, ConstraintIndex,
+                                     NewestConstraint, assess, level_for, outside_instrument,
+                                     points_verdict)
 
 
 def plane(n=200, z=0.08, half=0.01):
@@ -33,6 +34,52 @@ def test_levels_from_the_two_thresholds():
     assert level_for(0.015, 0.015, 0.006) == WARN
     assert level_for(0.006, 0.015, 0.006) == STOP
     assert level_for(float("nan"), 0.015, 0.006) == UNKNOWN
+
+
+def test_the_level_is_that_of_the_lower_bound():
+    # 7 mm measured with a 2 mm error: the tip may be 5 mm away, under the STOP threshold
+    assert level_for(0.007, 0.015, 0.006, error=0.002) == STOP
+    assert level_for(0.0165, 0.015, 0.006, error=0.002) == WARN
+    assert level_for(0.0175, 0.015, 0.006, error=0.002) == OK
+    a = assess(ConstraintIndex(plane()), np.array([0.0, 0.0, 0.073]), True, 0.0, 0.5, 0.015, 0.006, error=0.002)
+    assert a.level == STOP and a.distance == pytest.approx(0.007, abs=1e-4)  # the measured distance is kept
+
+
+def test_only_the_newest_constraint_by_stamp_counts():
+    newest = NewestConstraint()
+    assert newest.seen(200, False)
+    assert not newest.seen(100, True)  # an older frame's message, late: does not bring validity back
+    assert (newest.stamp, newest.valid) == (200, False)
+    assert newest.seen(200, True) and newest.valid  # the same frame again: the later word counts
+    assert newest.seen(200, False) and not newest.valid
+    newest.reset()  # ROS time went back
+    assert newest.seen(50, True) and (newest.stamp, newest.valid) == (50, True)
+
+
+def constraint(stamp, valid):
+    newest = NewestConstraint()
+    newest.seen(stamp, valid)
+    return newest
+
+
+@pytest.mark.parametrize("points, newest, waited, verdict, words", [
+    (200, constraint(200, True), 0.0, USE, ""),
+    (None, constraint(200, True), 5.0, REFUSE, "no constraint points received yet"),
+    # older valid points after a newer invalid constraint: never a level, at once
+    (100, constraint(200, False), 0.0, REFUSE, "not valid"),
+    (200, constraint(200, False), 0.0, REFUSE, "not valid"),
+    # older points of a newer valid constraint: its own points are on their way, then too late
+    (100, constraint(200, True), 0.01, WAIT, ""),
+    (100, constraint(200, True), 0.2, REFUSE, "no constraint points for the newest constraint"),
+    # points whose constraint message has not come
+    (300, constraint(200, True), 0.01, WAIT, ""),
+    (300, constraint(200, True), 0.2, REFUSE, "no constraint message"),
+    (300, NewestConstraint(), 0.01, WAIT, ""),
+    (300, NewestConstraint(), 0.2, REFUSE, "no constraint message"),
+])
+def test_which_points_may_give_a_level(points, newest, waited, verdict, words):
+    v, why = points_verdict(points, newest, waited, patience=0.1)
+    assert v == verdict and words in why
 
 
 @pytest.mark.parametrize("index, tip, valid, age, words", [

@@ -3,8 +3,17 @@
 Subscribes ``/softtrack/constraint_points`` (PointCloud2, camera frame) and
 ``/softtrack/constraint`` (validity); looks the tips ``~tool_frames`` up in tf.  Publishes
 ``/softtrack/tool_distance`` (softtrack/ToolDistance, one message per tip) every time new
-constraint points arrive and whenever tf moves a tip (polled at ``~rate``), and
+constraint points arrive and whenever tf moves a tip or the level changes (polled at ``~rate``);
+until the first constraint points arrive (and again after ROS time went back), UNKNOWN with the
+reason for every tip at ``~rate`` (header.frame_id empty before the first points);
 ``/softtrack/tool_distance_markers`` (a line from each tip to its closest point, coloured by level).
+
+Only the points of the newest constraint message (by stamp, not by arrival), and only when that one
+is valid, give a level: points of an older frame that come late are dropped, and while the newest
+constraint's points are still on their way (tens of ms) nothing new is published, for at most the
+cloud watchdog's timeout, then UNKNOWN (softtrack.tool_distance.points_verdict). The level is that
+of a lower bound of the distance, the measured one minus ``~distance_error`` (m, default
+softtrack.tool_distance.DISTANCE_ERROR: why that value is there); ``distance`` is the measured one.
 
 Parameters: ``~tool_frames`` (list; default the dVRK's PSM1/PSM2 tool tips as in softtrack's
 simulator bags), ``~warn_distance`` and ``~stop_distance`` (m), ``~max_age`` (s: an older
@@ -42,7 +51,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 from softtrack.msg import ActiveConstraint, ToolDistance
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.tracker_node import number_param, strip_frame_id
-from softtrack.tool_distance import STOP, UNKNOWN, WARN, Assessment, ConstraintIndex, assess
+from softtrack.tool_distance import (DISTANCE_ERROR, REFUSE, STOP, UNKNOWN, WAIT, WARN, Assessment,
+                                     ConstraintIndex, NewestConstraint, assess, points_verdict)
 
 COLORS = {UNKNOWN: (0.6, 0.6, 0.6), 1: (0.2, 0.9, 0.2), WARN: (1.0, 0.8, 0.0), STOP: (1.0, 0.1, 0.1)}
 
@@ -98,8 +108,11 @@ class ToolDistanceNode:
         self.radius = float(rospy.get_param("~instrument_radius", 0.0045))
         self.length = float(rospy.get_param("~instrument_length", 0.2))
         self.max_points = int(rospy.get_param("~max_points", 8000))
+        self.error = float(rospy.get_param("~distance_error", DISTANCE_ERROR))
         if not 0 < self.stop <= self.warn:
             raise ValueError("need 0 < stop_distance <= warn_distance")
+        if not self.error >= 0:
+            raise ValueError("need distance_error >= 0")
         periods = float(rospy.get_param("~watchdog_periods", 2.0))
         min_timeout = float(rospy.get_param("~watchdog_min_timeout", 0.1))
         if periods < 1.0 or min_timeout <= 0:
@@ -112,8 +125,13 @@ class ToolDistanceNode:
         self.index = None
         self.cloud_frame = ""
         self.cloud_stamp = rospy.Time(0)
-        self.valid = {}  # constraint stamp (ns) -> valid, for the clouds that come after
-        self.constraint_valid = False
+        self.newest = NewestConstraint()
+        self.changed_wall = time.monotonic()  # when the newest constraint or points last arrived
+        self.late_points = 0  # constraint points dropped: older than the newest constraint
+        self.used_points = 0
+        rospy.on_shutdown(lambda: rospy.loginfo(
+            "tool distance: %d constraint point clouds taken, %d dropped as older than the newest constraint",
+            self.used_points, self.late_points))
         self.last_pose = {}
         self.last_level = {}
         self.tf_buffer = tf2_ros.Buffer(rospy.Duration(10.0))
@@ -128,14 +146,13 @@ class ToolDistanceNode:
         start_periodic("tool distance: poll", self.period, lambda: self.update(force=False))
 
     def on_constraint(self, msg):
+        self.check_time_jump()  # a new timeline's first message must not be judged against the old's
         with self.lock:
             self.constraint_arrivals.arrived()
-            self.valid[msg.header.stamp.to_nsec()] = msg.valid
-            while len(self.valid) > 50:
-                self.valid.pop(next(iter(self.valid)))
-            if not msg.valid:  # lost: UNKNOWN from this very message on, not from the next cloud
-                self.constraint_valid = False
-        if not msg.valid:
+            newest = self.newest.seen(msg.header.stamp.to_nsec(), msg.valid)
+            if newest:
+                self.changed_wall = time.monotonic()
+        if newest and not msg.valid:  # lost: UNKNOWN from this very message on, not from the next cloud
             self.update(force=True)
 
     def on_cloud(self, msg):
@@ -144,16 +161,27 @@ class ToolDistanceNode:
         except ValueError as exc:
             rospy.logerr_throttle(5.0, "tool distance: constraint points skipped: %s", exc)
             return
+        self.check_time_jump()
+        stamp = msg.header.stamp.to_nsec()
+        with self.lock:
+            self.cloud_arrivals.arrived()
+            late = self.newest.stamp is not None and stamp < self.newest.stamp or \
+                self.index is not None and stamp < self.cloud_stamp.to_nsec()
+            if late:
+                self.late_points += 1
+        if late:  # their constraint is no longer the newest: they can only be wrong now
+            rospy.logdebug("tool distance: constraint points %.3f s older than the newest constraint dropped "
+                           "(%d so far)", ((self.newest.stamp or stamp) - stamp) * 1e-9, self.late_points)
+            return
         t0 = time.perf_counter()
         index = ConstraintIndex(xyz, self.max_points)
         with self.lock:
-            self.cloud_arrivals.arrived()
+            self.used_points += 1
             self.index = index
             self.dropped_reason = ""
             self.cloud_frame = strip_frame_id(msg.header.frame_id)
             self.cloud_stamp = msg.header.stamp
-            # an empty cloud is what the constraint cloud sends for an invalid constraint
-            self.constraint_valid = self.valid.get(msg.header.stamp.to_nsec(), len(index) > 0) and len(index) > 0
+            self.changed_wall = time.monotonic()
         rospy.logdebug("tool distance: k-d tree of %d points in %.2f ms", len(index),
                        (time.perf_counter() - t0) * 1e3)
         self.update(force=True)
@@ -169,8 +197,8 @@ class ToolDistanceNode:
             self.index = None
             self.dropped_reason = (f"ROS time went back by {(last - now).to_sec():.2f} s: waiting for new "
                                    "constraint points")
-            self.valid.clear()
-            self.constraint_valid = False
+            self.newest.reset()
+            self.changed_wall = time.monotonic()
             self.cloud_stamp = rospy.Time(0)
             self.last_pose.clear()
         # the listener clears it too, but only when the next tf message comes: until then a lookup
@@ -208,24 +236,30 @@ class ToolDistanceNode:
     def update(self, force: bool):
         now = self.check_time_jump()
         with self.lock:
-            index, frame, stamp, valid = self.index, self.cloud_frame, self.cloud_stamp, self.constraint_valid
+            index, frame, stamp = self.index, self.cloud_frame, self.cloud_stamp
+            verdict, why = points_verdict(stamp.to_nsec() if index is not None else None, self.newest,
+                                          time.monotonic() - self.changed_wall, self.cloud_arrivals.timeout())
             stale = self.stale_reason(stamp, now) if index is not None else self.dropped_reason
-        if not frame:
+        if verdict == WAIT:  # the newest constraint's points are on their way: the last message stands
             return
         markers = MarkerArray()
         for k, tool in enumerate(self.tools):
-            tip, shaft, info = self.tip_pose(tool)
+            tip, shaft, info = self.tip_pose(tool) if frame else (None, None, "")
             pose_stamp = info if tip is not None else now
             key = None if tip is None else tuple(np.round(tip, 5))
             age = (now - stamp).to_sec()
-            if stale and (valid or index is None):
+            if verdict == REFUSE:
+                a = Assessment(UNKNOWN, stale if index is None and stale else why)
+            elif stale:
                 a = Assessment(UNKNOWN, stale)
             else:
-                a = assess(index, tip, valid, age, self.max_age, self.warn, self.stop, shaft, self.radius,
-                           self.length, no_tip_reason=info if tip is None else "")
+                a = assess(index, tip, True, age, self.max_age, self.warn, self.stop, shaft, self.radius,
+                           self.length, no_tip_reason=info if tip is None else "", error=self.error)
             # publish on new points, on a moved tip, and on any change of level (a constraint that
-            # goes stale must turn UNKNOWN even when nothing moves)
-            if not force and key == self.last_pose.get(tool) and a.level == self.last_level.get(tool):
+            # goes stale must turn UNKNOWN even when nothing moves); with no points at all, at every
+            # poll: a controller that just connected hears why there is no level
+            if not force and index is not None and key == self.last_pose.get(tool) \
+                    and a.level == self.last_level.get(tool):
                 continue
             self.last_pose[tool], self.last_level[tool] = key, a.level
             msg = ToolDistance()
