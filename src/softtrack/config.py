@@ -157,6 +157,31 @@ class TrackerConfig:
     #: fewer live trackers than this is always a failure (a homography needs points)
     min_trackers: int = 8
 
+    # --- visibility (softtrack.visibility; not in the thesis, both presets) ---------------------
+    #: no AC is claimed on a frame without usable tissue texture (near black, blown out, dense
+    #: smoke), and nothing is tracked into it or learnt from it: the tracker takes it as a
+    #: black-out. Blocks of visibility_block px of the processed frame are judged; a block is
+    #: usable with a mean luminance >= visibility_dark, its darkest channel's mean below
+    #: visibility_saturated (not white) and detail (block means less their 5x5 mean) spanning
+    #: >= visibility_min_contrast grey levels over 3x3 blocks. Chosen on ../shared/data at 640 px
+    #: wide (surgt_stereo, 21 frames of davinci_stereo/clip, the 32 of davinci_stereo/tools with
+    #: the white irrigator over 38-53 % of the AC, 11 of cholec_clip; tools/visibility_thresholds.py):
+    #: real frames had >= 0.64 of their blocks usable (cholec's black border; the others >= 0.97)
+    #: and >= 0.98 of the AC's; darkened to 10 % <= 0.07 of the frame's; blown out (x6 + 40)
+    #: <= 0.29; behind 95 % haze <= 0.23; behind 70 % haze >= 0.52 and >= 0.64 of the AC's. On the
+    #: simulator it fires only where the AC is totally hidden by exp3's dense smoke, never in the
+    #: light smoke of exp3 or exp5.
+    visibility_check: bool = True
+    visibility_block: int = 8
+    visibility_dark: float = 16.0
+    visibility_saturated: float = 250.0
+    visibility_min_contrast: float = 4.0
+    #: a usable block's mean colour has at least this HSV saturation: 95 % haze applied at full
+    #: resolution left up to 0.52 of the blocks with detail (its own wisps), 0.16 with colour too
+    visibility_min_saturation: float = 0.05
+    #: a frame is usable when at least this share of its blocks, and of the AC's, is
+    visibility_min_fraction: float = 0.3
+
     # --- 5. model buffer ----------------------------------------------------------------------
     buffer_most_features: int = 3
     buffer_strongest_response: int = 3
@@ -320,6 +345,8 @@ class TrackerConfig:
                              f"{self.reacquire_max_area_change}")
         if not 0.0 < self.fewer_hops_inlier_share <= 1.0:
             raise ValueError(f"fewer_hops_inlier_share must be in (0, 1], not {self.fewer_hops_inlier_share}")
+        if self.visibility_block < 2 or not 0.0 <= self.visibility_min_fraction <= 1.0:
+            raise ValueError("visibility_block must be >= 2 and visibility_min_fraction in [0, 1]")
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",

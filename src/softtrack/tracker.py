@@ -42,6 +42,7 @@ from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.priority import lower_current_thread
 from softtrack.reinit import ReinitOutcome, reinitialize
 from softtrack.scene_motion import SceneMotion
+from softtrack.visibility import Visibility, judge_visibility
 
 INIT, TRACKING, REINIT = "init", "tracking", "reinit"
 
@@ -162,6 +163,8 @@ class Tracker:
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
         self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
+        #: the last frame's softtrack.visibility judgement (None before one; for logs and tests)
+        self.last_visibility: Optional[Visibility] = None
         #: every finished re-initialization attempt, accepted or not (for benchmarks and logs)
         self.reinit_history: List[ReinitOutcome] = []
 
@@ -176,6 +179,11 @@ class Tracker:
         self.__init__(self.config)
         p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
+        if self.config.visibility_check:  # an AC drawn on a frame that shows nothing is no AC
+            self.last_visibility = judge_visibility(p.color, poly, self.config)
+            if not self.last_visibility.usable:
+                raise geometry.PolygonError(f"{self.last_visibility.describe()}: draw the AC on a frame "
+                                            f"that shows the tissue")
         # no tracker, and no feature of the surgeon's template, on an instrument
         mask = geometry.polygon_mask(poly, p.gray.shape) & tissue_mask(p.color, self.config, self._instruments(p))
         features = detect(self._detector, feature_image(p, self.config), mask)
@@ -204,6 +212,11 @@ class Tracker:
         check_frame(frame, self._size)
         self._frame += 1
         p = preprocess(frame, self.config)
+        if self.config.visibility_check:
+            ac = self._track.polygon if self._phase != REINIT and self._track is not None else None
+            self.last_visibility = judge_visibility(p.color, ac, self.config)
+            if not self.last_visibility.usable:
+                return self._unseen(t0)
         if self.config.mode == "realtime":
             return self._update_realtime(p, t0)
         return self._update_thesis(p, t0)
@@ -313,6 +326,14 @@ class Tracker:
                 self._healthy.append((p.gray, track.h, track))
             self._prev = p
             return self._result(t0, claim=True)
+        self._lose_track(track, last_good, last_h)
+        self._submit_reinit(p)
+        self._prev = p
+        return self._result(t0, claim=False)
+
+    def _lose_track(self, track, last_good, last_h) -> None:
+        """Realtime: the AC ``track`` (last seen at ``last_good`` in ``self._prev``, by ``last_h``
+        from its reference frame) is lost; the scene's motion is followed from that frame on."""
         self._phase = REINIT
         self._track = None
         self._scene_hops = track.hops + 1 if track is not None else 1
@@ -321,8 +342,21 @@ class Tracker:
                                       appearance=self._clean_appearance(track, last_h),
                                       mask=tissue_mask(self._prev.color, self.config))
         self._healthy.clear()
-        self._submit_reinit(p)
-        self._prev = p
+
+    def _unseen(self, t0: float) -> TrackResult:
+        """A frame without usable tissue texture (softtrack.visibility), taken as a black-out: no AC
+        is claimed, nothing is tracked into it, learnt from it or searched in it, and it does not
+        become the previous frame. A tracked AC is lost here as on a tracking failure; a running
+        re-initialization is dropped (its catch-up cannot cross this frame). When texture returns
+        the AC is found again as after any black-out: by the scene's motion from the last good
+        frame, whose appearance it must match (realtime), or by re-initialization."""
+        if self._phase != REINIT:
+            track = self._track
+            if self.config.mode == "realtime" and track is not None and self._prev is not None:
+                self._lose_track(track, track.polygon.copy(), None if track.h is None else track.h.copy())
+            self._phase, self._track = REINIT, None
+        elif self._worker is not None:
+            self._worker.cancel_reinit()
         return self._result(t0, claim=False)
 
     def _clean_appearance(self, track, last_h):

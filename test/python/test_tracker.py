@@ -42,7 +42,9 @@ def test_blackout_triggers_reinit_and_claims_nothing(blackout_sequence, mode):
     dark = [r for r, b in zip(results, seq.blackout) if b]
     assert dark and all(r.phase == REINIT and r.polygon is None for r in dark)
     assert all(r.reliability is None and r.tracker_reliability is None for r in dark)
-    assert len(tr.reinit_history) >= 1
+    # found again once the frames show tissue again: by re-initialization or (realtime) the scene's
+    # motion, both counted; black frames are not searched (softtrack.visibility)
+    assert results[-1].reinit_count >= 1 and results[-1].polygon is not None
 
 
 @pytest.mark.parametrize("scene_recovery", [False, True])
@@ -74,11 +76,12 @@ def test_realtime_refinds_the_region_at_its_shifted_place(blackout_sequence, sce
 def test_realtime_update_never_waits_for_the_reinit(blackout_sequence):
     """While the worker is busy, update() returns with phase reinit: frames are not held back."""
     seq = blackout_sequence
-    tr = Tracker(TrackerConfig.preset("realtime"))
+    # without the scene's motion, which would re-claim the AC on the first frame after the black-out
+    tr = Tracker(TrackerConfig.preset("realtime", scene_recovery=False))
     tr.init(seq.frames[0], seq.polygon)
     for f in seq.frames[1:25]:
         tr.update(f)
-    r = tr.update(seq.frames[25])  # the first black frame fails tracking and starts the worker
+    r = tr.update(seq.frames[25])  # the first black frame loses the AC; the worker starts at frame 30
     assert r.phase == REINIT
     busy_returns = 0
     for f in seq.frames[26:40]:
@@ -204,7 +207,7 @@ def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
     seq = panning_sequence
     tr = Tracker(TrackerConfig.preset("realtime"))
     flat = np.full_like(seq.frames[0], 128)  # no texture: no trackable points inside the polygon
-    with pytest.raises(ValueError, match="trackable"):
+    with pytest.raises(ValueError, match="trackable|no usable tissue texture"):
         tr.init(flat, seq.polygon)
     with pytest.raises(RuntimeError, match="before init"):
         tr.update(seq.frames[1])
