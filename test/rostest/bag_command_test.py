@@ -37,6 +37,11 @@ def is_watchdog(m) -> bool:
     return m.phase == "lost" and not m.valid and m.processing_ms == 0.0
 
 
+def polygon_of(m, width):
+    """An ActiveConstraint's polygon in the bag's full-resolution pixels."""
+    return np.array([[p.x, p.y] for p in m.polygon]) * (width / float(m.image_width))
+
+
 def read_truth(bag_path):
     """The bag's frames in order: [(stamp ns, true polygon or None)], and the left image count."""
     frames = []
@@ -95,13 +100,23 @@ class BagCommandTest(unittest.TestCase):
             rospy.loginfo("bag command: diagnostics %s: %s", name, values)
         rospy.loginfo("bag command: %d of %d frames answered; missing frames: %s", len(answered),
                       len(stamps), missing[:50])
+        phases = {}
+        for msgs in got.values():
+            phases[msgs[0].phase] = phases.get(msgs[0].phase, 0) + 1
+        scores = []  # reported: the issue saw 0.45-0.64 on such a bag, 0.87 for `softtrack track`
+        for s, truth in frames:
+            if s in got and got[s][0].valid and truth is not None:
+                scores.append(polygon_jaccard(polygon_of(got[s][0], width), truth))
+        rospy.loginfo("bag command: answers by phase %s; valid on %d frames, mean Jaccard %.3f", phases,
+                      len(scores), float(np.mean(scores)) if scores else float("nan"))
+        self.assertFalse([i for i, s in enumerate(stamps) if s in got and any(
+            m.valid and m.phase == "dropped" for m in got[s])], "a dropped frame's answer is valid")
 
         self.assertTrue(stamps[0] in got, "no ActiveConstraint for the bag's first image "
                                           f"(first answered: frame {answered[0] if answered else None})")
         first = got[stamps[0]][0]
         self.assertTrue(first.valid, f"the first image's constraint is not valid (phase {first.phase})")
-        poly = np.array([[p.x, p.y] for p in first.polygon]) * (width / float(first.image_width))
-        jaccard = polygon_jaccard(poly, frames[0][1])
+        jaccard = polygon_jaccard(polygon_of(first, width), frames[0][1])
         rospy.loginfo("bag command: frame 0 Jaccard %.3f", jaccard)
         self.assertGreaterEqual(jaccard, FIRST_FRAME_JACCARD)
         self.assertGreaterEqual(len(answered), ANSWERED_SHARE * len(stamps),
