@@ -38,6 +38,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "max_refind_hops": 0,
     "motion_model": "homography",
     "instrument_masking": False,
+    "refind_deformable": False,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -248,6 +249,36 @@ class TrackerConfig:
     #: homography re-initialization: the new polygon's area must be within this factor of the
     #: template polygon's area
     max_area_change: float = 3.0
+    # --- re-finding on deformed tissue (softtrack.reinit.refind_deformed) -----------------------
+    #: realtime: when no template's homography holds at reinit_ransac_threshold, a looser re-find:
+    #: per template, a similarity of its matches, refined by Lucas-Kanade of its appearance patch,
+    #: the AC moved by a deformable fit of that, claimed only if it looks as in the template
+    #: (thesis: no such path). On the real-texture scenes real1/real2 (seed 0) the tight path
+    #: re-found nothing in the 2 s after the blackout; with this, the buffer of the frame before
+    #: it re-found the AC in 11/11 and 13/13 frames sampled after it (mean J 0.90 / 0.89)
+    refind_deformable: bool = True
+    #: the similarity's RANSAC threshold, as a share of the template AC's size (sqrt of its area);
+    #: real1/real2: 0.1 lost a find, 0.25 found the same at a lower minimum J (0.67 against 0.69)
+    refind_ransac_fraction: float = 0.15
+    #: the Lowe ratio of the matches it starts from (match_ratio for the tight homography). On
+    #: real2's small AC (28 template features) 0.8 left too few: 3 of 15 frames after the blackout
+    #: re-found, 0.9 14 of 15; 1.0 no better on real1/real2
+    refind_match_ratio: float = 0.9
+    #: matches the similarity must explain (a similarity needs 2); real2: 8 lost a find, 4 gained none
+    refind_min_inliers: int = 6
+    #: how the aligned appearance moves the AC (softtrack.motion_model: "homography", "mls", "tps").
+    #: real1: "homography" re-found 5 of 11 frames (its rigid AC fails the block check), "mls" and
+    #: "tps" 11 (mean J 0.900 / 0.903); test_reinit_deformed's scene J 0.974 / 0.969 / 0.895
+    refind_motion_model: str = "mls"
+    #: the reliability index of such a re-find: the share of the AC's blocks (the template's
+    #: pixels, refind_block px) whose NCC with the current frame, warped back by the fitted motion,
+    #: is >= refind_block_ncc; claimed when >= max(refind_min_blocks, reliability_accept). The AC
+    #: placed where it is not (300 random placements on real2's frames and on other footage, SurgT
+    #: and davinci tools) scored at most 0.40; the true AC 0.63-1.0 on real1 (its fine texture
+    #: decorrelates most under the deformation), 0.94-1.0 on real2; 0.8 lost 4 of real1's 11 finds
+    refind_block: int = 12
+    refind_block_ncc: float = 0.7
+    refind_min_blocks: float = 0.7
     #: realtime: an AC found again (re-initialization, scene recovery) is refused when its area is
     #: not within this factor of the area the surgeon drew it with (0 = no check). The template
     #: bound above compares with a template's polygon: in the hour-long soak a wrong homography
@@ -347,6 +378,13 @@ class TrackerConfig:
             raise ValueError(f"fewer_hops_inlier_share must be in (0, 1], not {self.fewer_hops_inlier_share}")
         if self.visibility_block < 2 or not 0.0 <= self.visibility_min_fraction <= 1.0:
             raise ValueError("visibility_block must be >= 2 and visibility_min_fraction in [0, 1]")
+        if self.refind_motion_model not in MOTION_MODELS:
+            raise ValueError(f"refind_motion_model must be one of {', '.join(MOTION_MODELS)}, not "
+                             f"{self.refind_motion_model!r}")
+        if not (self.refind_ransac_fraction > 0 and self.refind_min_inliers >= 2 and self.refind_block >= 4
+                and 0 < self.refind_block_ncc <= 1 and 0 < self.refind_min_blocks <= 1):
+            raise ValueError("need refind_ransac_fraction > 0, refind_min_inliers >= 2, refind_block >= 4, "
+                             "refind_block_ncc and refind_min_blocks in (0, 1]")
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",

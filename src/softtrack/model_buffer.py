@@ -14,6 +14,10 @@ softtrack's realtime mode also bounds how far a template may be from the surgeon
 many re-finds away as the bound is not kept, so a re-found AC's error cannot compound through
 the buffer.
 
+A template made with its frame's image also keeps its *appearance*: the gray image around the AC
+(:class:`Patch`).  Re-finding the AC on tissue that has deformed since (``reinit.refind_deformed``)
+aligns it with the current frame, and checks by it that what was found looks like the AC.
+
 Which tracking frames may compete for a group depends on how well tracking was going in them: at
 least 85 % live trackers for "most features", 75 % for "strongest response", 65 % for "latest".
 The buffer is not thread-safe: the tracker mutates it from one thread only.
@@ -31,6 +35,22 @@ from softtrack.config import TrackerConfig
 from softtrack.features import FeatureSet
 
 _ids = itertools.count()
+#: the appearance patch reaches this share of the AC's size beyond its bounding box: room for
+#: the Lucas-Kanade windows at the AC's rim
+_PATCH_MARGIN = 0.25
+
+
+@dataclass(frozen=True)
+class Patch:
+    """The processed gray image of a template's frame around its AC (a crop, not the frame:
+    13 templates of ~100x100 px cost ~0.1 MB)."""
+
+    gray: np.ndarray  #: uint8 crop
+    origin: np.ndarray  #: (x0, y0) of the crop in the template frame's processed pixels
+
+    def to_patch(self, points: np.ndarray) -> np.ndarray:
+        """Template-frame points in the crop's pixels."""
+        return np.asarray(points, np.float64).reshape(-1, 2) - self.origin
 
 
 @dataclass(frozen=True)
@@ -44,6 +64,8 @@ class Template:
     #: re-finds between the surgeon's drawing and the AC this template was taken from (0: the
     #: drawing itself, or tracking from it without a loss)
     hops: int = 0
+    #: the AC's appearance in that frame (None when the template was made without its image)
+    patch: Optional[Patch] = None
     id: int = field(default_factory=lambda: next(_ids))
 
     @property
@@ -52,11 +74,30 @@ class Template:
 
 
 def make_template(features: FeatureSet, polygon: np.ndarray, frame: int, source: str,
-                  config: TrackerConfig, reliability: float = 1.0, hops: int = 0) -> Template:
+                  config: TrackerConfig, reliability: float = 1.0, hops: int = 0,
+                  gray: Optional[np.ndarray] = None) -> Template:
+    """A template of ``polygon``'s AC; with ``gray`` (that frame's processed gray image) it
+    keeps the AC's appearance too (:func:`crop_patch`)."""
     kept = features.strongest(config.max_template_features)
-    return Template(features=kept, polygon=np.asarray(polygon, np.float64).copy(), frame=frame,
+    poly = np.asarray(polygon, np.float64).copy()
+    return Template(features=kept, polygon=poly, frame=frame,
                     source=source, reliability=reliability,
-                    mean_top_response=features.mean_top_response(config.response_top_n), hops=hops)
+                    mean_top_response=features.mean_top_response(config.response_top_n), hops=hops,
+                    patch=None if gray is None else crop_patch(gray, poly, config.lk_window))
+
+
+def crop_patch(gray: np.ndarray, polygon: np.ndarray, window: int) -> Optional[Patch]:
+    """The crop of ``gray`` around ``polygon``: its bounding box grown by ``_PATCH_MARGIN`` of the
+    AC's size and by ``window`` (a Lucas-Kanade window) px, inside the image; None when the
+    polygon lies outside it."""
+    h, w = gray.shape[:2]
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    grow = _PATCH_MARGIN * float(np.sqrt(max(0.0, np.prod(hi - lo)))) + window
+    x0, y0 = (int(max(0, np.floor(v - grow))) for v in lo)
+    x1, y1 = int(min(w, np.ceil(hi[0] + grow) + 1)), int(min(h, np.ceil(hi[1] + grow) + 1))
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    return Patch(gray=np.ascontiguousarray(gray[y0:y1, x0:x1]).copy(), origin=np.array([x0, y0], np.float64))
 
 
 class _RankedGroup:

@@ -10,6 +10,14 @@ accumulated; DBSCAN on the matched frame points; the largest cluster; then eithe
   the cluster's matches maps its own AC polygon into the frame; the reliability index is that
   template's inlier fraction.  The AC keeps the shape the surgeon drew.
 
+When no template's homography holds (tissue that deformed and moved while the AC was unseen: a
+tight threshold refuses the matches, and on a small AC the DBSCAN cluster keeps few of them), the
+realtime preset tries :func:`refind_deformed` (``refind_deformable``): a looser similarity of each
+template's matches, refined by aligning the template's appearance patch with the frame
+(Lucas-Kanade), a deformable motion (``softtrack.motion_model``) of those alignments moving the AC,
+and a claim only when the AC so found looks as in the template, block by block: that share of
+matching blocks is the reliability index, gated as every other.
+
 Everything here is a pure function of its inputs (thread-safe given its own detector), so the
 tracker can run it in a background worker.
 """
@@ -22,11 +30,12 @@ from typing import List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry
+from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
-from softtrack.features import FeatureSet, norm_type
+from softtrack.features import FeatureSet, norm_type, shi_tomasi_corners
 from softtrack.model_buffer import Template
 from softtrack.preprocess import Processed
+from softtrack.scene_motion import matched_block_fraction
 
 
 @dataclass
@@ -35,6 +44,19 @@ class TemplateMatches:
     template_points: np.ndarray  #: (M, 2) in the template's frame
     frame_points: np.ndarray  #: (M, 2) in the current frame
     frame_indices: np.ndarray  #: (M,) index of the matched frame feature
+    #: (M,) Lowe's ratio of each match (nearest / second nearest distance; 0 with one neighbour)
+    ratios: Optional[np.ndarray] = None
+
+    def within(self, ratio: float) -> Optional["TemplateMatches"]:
+        """The matches whose ratio is at most ``ratio`` (None when none is; all of them when
+        their ratios were not kept)."""
+        if self.ratios is None:
+            return self
+        keep = self.ratios <= ratio
+        if not keep.any():
+            return None
+        return TemplateMatches(self.template, self.template_points[keep], self.frame_points[keep],
+                               self.frame_indices[keep], self.ratios[keep])
 
 
 @dataclass
@@ -51,15 +73,20 @@ class ReinitOutcome:
     frame: int = -1  #: the frame it was computed on
     #: re-finds between the surgeon's drawing and this AC: one more than the template(s) it came from
     hops: int = 0
+    #: how the AC was placed: "homography" (one homography at reinit_ransac_threshold),
+    #: "deformed" (refind_deformed) or "chan_vese"; "" when none was
+    method: str = ""
 
     @property
     def accepted(self) -> bool:
         return self.polygon is not None
 
 
-def match_templates(templates: Sequence[Template], frame: FeatureSet, config: TrackerConfig
-                    ) -> List[TemplateMatches]:
-    """Brute-force k-NN matching of each template against the frame, with Lowe's ratio test."""
+def match_templates(templates: Sequence[Template], frame: FeatureSet, config: TrackerConfig,
+                    ratio: Optional[float] = None) -> List[TemplateMatches]:
+    """Brute-force k-NN matching of each template against the frame, with Lowe's ratio test at
+    ``ratio`` (default ``config.match_ratio``)."""
+    ratio = config.match_ratio if ratio is None else ratio
     out = []
     if len(frame) < 2:
         return out
@@ -68,17 +95,19 @@ def match_templates(templates: Sequence[Template], frame: FeatureSet, config: Tr
         if t.n_features == 0:
             continue
         knn = matcher.knnMatch(t.features.descriptors, frame.descriptors, k=2)
-        q, r = [], []
+        q, r, rs = [], [], []
         for pair in knn:
-            if len(pair) == 2 and pair[0].distance <= config.match_ratio * pair[1].distance:
+            if len(pair) == 2 and pair[0].distance <= ratio * pair[1].distance:
                 q.append(pair[0].queryIdx)
                 r.append(pair[0].trainIdx)
+                rs.append(pair[0].distance / pair[1].distance if pair[1].distance > 0 else 0.0)
             elif len(pair) == 1:
                 q.append(pair[0].queryIdx)
                 r.append(pair[0].trainIdx)
+                rs.append(0.0)
         if q:
             q, r = np.array(q), np.array(r)
-            out.append(TemplateMatches(t, t.features.points[q], frame.points[r], r))
+            out.append(TemplateMatches(t, t.features.points[q], frame.points[r], r, np.array(rs)))
     return out
 
 
@@ -208,29 +237,232 @@ def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, confi
     return poly, fraction, "ok", template
 
 
+#: the appearance alignment follows at most this many corners of a template's patch, taken at
+#: least _ALIGN_SPACING px apart
+_ALIGN_CORNERS = 150
+_ALIGN_SPACING = 4
+#: forward-backward error (px) above which a corner's alignment is not trusted
+_ALIGN_FB = 1.0
+#: alignment passes: each starts from the affine map of the previous pass's alignments
+_ALIGN_PASSES = 2
+#: the blur before the block correlations (as the scene recovery's check, scene_motion)
+_VERIFY_SIGMA = 2.0
+#: the verification warps the frame back on a grid this coarse (px), interpolated in between:
+#: a deformable field is smooth, and evaluating it at every pixel of the patch cost ~4x as much
+_VERIFY_STEP = 2
+
+
+@dataclass
+class DeformedFind:
+    """The AC re-found on deformed tissue by one template (:func:`refind_deformed`)."""
+    polygon: np.ndarray  #: the AC in the current frame (processed px)
+    score: float  #: share of its blocks that look as in the template: the reliability index
+    aligned: int  #: the patch corners the motion was fitted to
+    template: Template
+
+
+def refind_deformed(template: Template, template_points: np.ndarray, frame_points: np.ndarray,
+                    frame: Processed, config: TrackerConfig) -> Tuple[Optional[DeformedFind], str]:
+    """The AC of ``template`` in ``frame`` from the template's matches (``template_points`` ->
+    ``frame_points``), on tissue that may have deformed since; (None, why) when not found.
+
+    1. A RANSAC similarity of the matches, at ``refind_ransac_fraction`` of the AC's size: loose
+       enough for a deformed AC, and two matches per hypothesis, so few matches suffice.
+    2. The template's appearance patch aligned with the frame warped back by it: Lucas-Kanade of
+       the patch's corners (forward-backward checked), twice, the second pass from the affine map
+       of the first's alignments.
+    3. ``refind_motion_model`` (softtrack.motion_model) fitted to the alignments moves the AC; it
+       must not fold.
+    4. The frame warped back into the template by that motion must match the patch (block NCC >=
+       ``refind_block_ncc``) in ``refind_min_blocks`` of the AC's blocks seen, with at least
+       ``scene_min_visible`` of the AC in the frame."""
+    patch = template.patch
+    if patch is None:
+        return None, "no appearance patch"
+    if len(template_points) < config.refind_min_inliers:
+        return None, "too few matches"
+    size = float(np.sqrt(max(geometry.polygon_area(template.polygon), 1.0)))
+    m, inl = cv2.estimateAffinePartial2D(np.asarray(template_points, np.float32),
+                                         np.asarray(frame_points, np.float32), method=cv2.RANSAC,
+                                         ransacReprojThreshold=config.refind_ransac_fraction * size,
+                                         maxIters=2000, confidence=0.995)
+    if m is None or int(inl.sum()) < config.refind_min_inliers:
+        return None, "no similarity"
+    h = np.vstack([m, [0.0, 0.0, 1.0]])
+    if not geometry.is_plausible_quad_warp(h, template.polygon, config.max_area_change):
+        return None, "implausible similarity"
+    ref_poly = patch.to_patch(template.polygon)
+    inside = geometry.polygon_mask(ref_poly, patch.gray.shape)
+    corners = shi_tomasi_corners(patch.gray, _ALIGN_CORNERS, _ALIGN_SPACING, inside)
+    need = max(config.min_homography_points, config.refind_min_inliers)
+    if len(corners) < need:
+        return None, "too little texture in the template"
+    ref = cur = None
+    for k in range(_ALIGN_PASSES):
+        aligned = align_patch(patch, corners, frame.gray, h, config)
+        if aligned is None or len(aligned[0]) < need:
+            return None, "appearance alignment failed"
+        ref, cur = aligned
+        if k + 1 < _ALIGN_PASSES:
+            # an affine, not a homography: on a small AC the alignments' homography is ill-posed
+            # (RANSAC's 4-point samples from a 50 px AC gave ones with the line at infinity beside it)
+            a_next, _ = cv2.estimateAffine2D(ref, cur, method=cv2.RANSAC,
+                                             ransacReprojThreshold=config.refind_ransac_fraction * size)
+            h_next = None if a_next is None else np.vstack([a_next, [0.0, 0.0, 1.0]])
+            if h_next is None or not geometry.is_plausible_quad_warp(h_next, template.polygon,
+                                                                     config.max_area_change):
+                break
+            h = h_next
+    motion = motion_model.fit(ref, cur, config.replace(motion_model=config.refind_motion_model))
+    if motion is None:
+        return None, "no motion fits the alignment"
+    polygon = motion.move_polygon(template.polygon)
+    # a deformable motion is judged by what it does to the AC (is_fold_free: the same orientation,
+    # simple, no fold anywhere over it) and by its area; its homography prior alone may be one
+    # that is_plausible_quad_warp refuses, for the reason above
+    if not (motion_model.is_fold_free(motion, template.polygon, polygon) and (
+            geometry.is_plausible_quad_warp(motion.h, template.polygon, config.max_area_change)
+            if not motion.deformable else _area_within(polygon, template.polygon, config.max_area_change))):
+        return None, "the fitted motion folds or changes the AC's size implausibly"
+    score, visible = appearance_agreement(patch, ref_poly, motion, frame.gray, config)
+    if visible < config.scene_min_visible:
+        return None, f"only {visible:.2f} of the AC in view"
+    return DeformedFind(polygon, score, int(motion.inliers.sum()), template), "ok"
+
+
+def _area_within(polygon: np.ndarray, reference: np.ndarray, factor: float) -> bool:
+    a, b = geometry.polygon_area(polygon), geometry.polygon_area(reference)
+    return a > 0 and b > 0 and 1.0 / factor <= a / b <= factor
+
+
+def align_patch(patch, corners: np.ndarray, gray: np.ndarray, h: np.ndarray, config: TrackerConfig
+                ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """Lucas-Kanade of ``corners`` (patch px) from the template's patch into ``gray`` warped back
+    by ``h`` (template frame -> current frame); (template-frame points, current-frame points) of
+    the corners that pass the forward-backward check inside the frame, or None."""
+    ph, pw = patch.gray.shape
+    to_frame = h @ np.array([[1.0, 0.0, patch.origin[0]], [0.0, 1.0, patch.origin[1]], [0.0, 0.0, 1.0]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warped = cv2.warpPerspective(gray, to_frame, (pw, ph), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    seen = cv2.warpPerspective(np.full(gray.shape, 255, np.uint8), to_frame, (pw, ph), flags=flags,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    lk = dict(winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels - 1,
+              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.lk_max_iterations, 0.01))
+    start = corners.reshape(-1, 1, 2).astype(np.float32)
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(patch.gray, warped, start, start.copy(),
+                                          flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(warped, patch.gray, nxt, start.copy(),
+                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    nxt = nxt.reshape(-1, 2)
+    fb = np.linalg.norm(back.reshape(-1, 2) - corners, axis=1)
+    ok = (st.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < _ALIGN_FB)
+    xi = np.clip(np.round(nxt[:, 0]).astype(int), 0, pw - 1)
+    yi = np.clip(np.round(nxt[:, 1]).astype(int), 0, ph - 1)
+    ok &= (nxt[:, 0] >= 0) & (nxt[:, 1] >= 0) & (nxt[:, 0] <= pw - 1) & (nxt[:, 1] <= ph - 1)
+    ok &= seen[yi, xi] > 0
+    if not ok.any():
+        return None
+    ref = corners[ok].astype(np.float64) + patch.origin
+    cur = geometry.transform_points(to_frame, nxt[ok])
+    return ref, cur
+
+
+def appearance_agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray,
+                         config: TrackerConfig) -> Tuple[float, float]:
+    """(share of the AC's blocks where ``gray`` warped back into the template by ``motion`` looks
+    as the template's patch, share of the AC in view). ``ref_poly``: the AC in patch px."""
+    ph, pw = patch.gray.shape
+    lo = np.floor(ref_poly.min(axis=0)).astype(int)
+    hi = np.ceil(ref_poly.max(axis=0)).astype(int)
+    x0, y0 = max(0, lo[0]), max(0, lo[1])
+    x1, y1 = min(pw, hi[0] + 1), min(ph, hi[1] + 1)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return 0.0, 0.0
+    gx = np.arange(x0, x1 + _VERIFY_STEP, _VERIFY_STEP, dtype=np.float64)
+    gy = np.arange(y0, y1 + _VERIFY_STEP, _VERIFY_STEP, dtype=np.float64)
+    grid = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    coarse = motion.apply(grid + patch.origin).reshape(len(gy), len(gx), 2).astype(np.float32)
+    # the coarse map's nodes at (gx - x0) / step: resize's pixel-centre convention, undone by hand
+    u = (np.arange(x1 - x0, dtype=np.float32) / _VERIFY_STEP)[None, :].repeat(y1 - y0, axis=0)
+    v = (np.arange(y1 - y0, dtype=np.float32) / _VERIFY_STEP)[:, None].repeat(x1 - x0, axis=1)
+    full = cv2.remap(coarse, u, v, cv2.INTER_LINEAR)
+    back = cv2.remap(gray, full[..., 0], full[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0)
+    h, w = gray.shape
+    in_view = ((full[..., 0] >= 0) & (full[..., 1] >= 0) & (full[..., 0] <= w - 1) & (full[..., 1] <= h - 1))
+    ac = geometry.polygon_mask(ref_poly - np.array([x0, y0]), (y1 - y0, x1 - x0)) > 0
+    area = int(ac.sum())
+    if area == 0:
+        return 0.0, 0.0
+    seen = ac & in_view
+    visible = float(seen.sum()) / area
+    a = cv2.GaussianBlur(patch.gray[y0:y1, x0:x1], (0, 0), _VERIFY_SIGMA).astype(np.float32)
+    b = cv2.GaussianBlur(back, (0, 0), _VERIFY_SIGMA).astype(np.float32)
+    score = matched_block_fraction(a, b, seen.astype(np.uint8), config.refind_block, config.refind_block_ncc)
+    return score, visible
+
+
+def _by_deformation(matches: List[TemplateMatches], frame: Processed, config: TrackerConfig
+                    ) -> Tuple[Optional[DeformedFind], str]:
+    """The first :func:`refind_deformed` find that may be claimed, trying the templates fewest
+    re-finds from the drawing first (their polygons carry fewer re-finds' errors), then those
+    with the most matches (all of them: the DBSCAN cluster of a small AC keeps few); (None, why
+    the last one failed) when none may be claimed. One template's alignment and check cost
+    15-100 ms here (real1/real2, load 10-17), so the search stops at the first claim rather than
+    scoring every template."""
+    reason = "no template with an appearance patch"
+    claim = max(config.refind_min_blocks, config.reliability_accept)
+    matches = [m for m in matches if m.template.patch is not None]
+    for m in sorted(matches, key=lambda m: (m.template.hops, -len(m.frame_points))):
+        found, why = refind_deformed(m.template, m.template_points, m.frame_points, frame, config)
+        if found is None:
+            reason = why
+        elif found.score < claim:
+            reason = f"deformed re-find: {found.score:.2f} of the blocks match (need {claim:.2f})"
+        else:
+            return found, "ok"
+    return None, reason
+
+
 def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequence[Template],
                  ac_area: float, config: TrackerConfig) -> ReinitOutcome:
     """Looks for the AC in ``frame`` (pre-processed, with ``frame_features`` detected on its
     enhanced edges) using ``templates``; ``ac_area`` is the AC's last known area (processed px²)."""
-    matches = match_templates(templates, frame_features, config)
-    if not matches:
+    deformable = config.reinit_method == "homography" and config.refind_deformable
+    # one matching pass: the deformed re-find's looser ratio test keeps a superset of the matches
+    loose = match_templates(templates, frame_features, config,
+                            max(config.match_ratio, config.refind_match_ratio) if deformable else None)
+    matches = [m for m in (lm.within(config.match_ratio) for lm in loose) if m is not None]
+    loose = [m for m in (lm.within(config.refind_match_ratio) for lm in loose) if m is not None]
+    if not matches and not (deformable and loose):
         return ReinitOutcome(None, 0.0, "no matches")
-    pts = np.vstack([m.frame_points for m in matches]).astype(np.float64)
+    pts = (np.vstack([m.frame_points for m in matches]).astype(np.float64) if matches
+           else np.zeros((0, 2)))
     eps, min_samples = dbscan_parameters(frame.size, ac_area, len(templates), config)
     in_cluster = largest_cluster(pts, eps, min_samples)
-    if not in_cluster.any():
+    if not in_cluster.any() and not deformable:
         return ReinitOutcome(None, 0.0, f"no DBSCAN cluster ({len(pts)} matches, eps {eps:.1f}, "
                                         f"min points {min_samples})")
     cluster = np.unique(pts[in_cluster], axis=0)
     shape = frame.gray.shape
 
     if config.reinit_method == "homography":
-        poly, reliability, reason, source = _by_homography(matches, in_cluster, config)
+        poly, reliability, reason, source = (_by_homography(matches, in_cluster, config) if in_cluster.any()
+                                             else (None, 0.0, "no DBSCAN cluster", None))
+        method = "homography"
+        if poly is None and deformable:
+            # no one homography at the tight threshold: the tissue may have deformed meanwhile
+            found, why = _by_deformation(loose, frame, config)
+            if found is not None:
+                poly, reliability, source, method = found.polygon, found.score, found.template, "deformed"
+            else:
+                reason = f"{reason}; {why}"
         if poly is None:
             return ReinitOutcome(None, 0.0, reason, cluster_points=cluster)
         mask = geometry.polygon_mask(poly, shape)
         hops = source.hops + 1
     else:
+        method = "chan_vese"
         # the hull pools every template's matches in the cluster: as far as the farthest of them
         offsets = np.cumsum([0] + [len(m.frame_points) for m in matches])
         hops = 1 + max(m.template.hops for m, a, b in zip(matches, offsets[:-1], offsets[1:])
@@ -255,4 +487,5 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
         return ReinitOutcome(None, reliability, f"only {len(inside)} features inside the new AC",
                              mask=mask, cluster_points=cluster)
     return ReinitOutcome(poly, reliability, "ok", tracker_points=inside.points,
-                         tracker_features=inside, mask=mask, cluster_points=cluster, hops=hops)
+                         tracker_features=inside, mask=mask, cluster_points=cluster, hops=hops,
+                         method=method)

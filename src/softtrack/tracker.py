@@ -194,7 +194,7 @@ class Tracker:
             raise geometry.PolygonError(
                 f"only {len(points)} trackable points inside the polygon: draw it over textured tissue, "
                 f"not over an instrument")
-        self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config))
+        self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config, gray=p.gray))
         self._start_track(features.strongest(self.config.max_trackers).points
                           if len(features) >= self.config.min_trackers else points, poly, 1.0)
         self._prev = p
@@ -564,7 +564,8 @@ class Tracker:
         self._reinit_count += 1
         self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops)
         self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
-                                               "reinit", self.config, outcome.reliability, outcome.hops))
+                                               "reinit", self.config, outcome.reliability, outcome.hops,
+                                               gray=p.gray))
         self._phase = TRACKING
 
     def _record(self, outcome: ReinitOutcome) -> None:
@@ -633,7 +634,7 @@ def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
     features = detect(detector, feature_image(p, config), inside, config.max_template_features)
     if len(features) < config.min_trackers:
         return None
-    return make_template(features, polygon, frame, "tracking", config, hops=hops)
+    return make_template(features, polygon, frame, "tracking", config, hops=hops, gray=p.gray)
 
 
 def trackers_off_instruments(outcome: ReinitOutcome, color: np.ndarray, config: TrackerConfig,
@@ -795,7 +796,7 @@ class _Worker:
         track, frame_at, gray_at = None, frame, p.gray
         if outcome.accepted:
             outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,
-                                             "reinit", cfg, outcome.reliability, outcome.hops)
+                                             "reinit", cfg, outcome.reliability, outcome.hops, gray=p.gray)
             pts = outcome.tracker_points.astype(np.float32)[:cfg.max_trackers]
             track = _Track(ref_points=pts.copy(), ref_polygon=outcome.polygon.copy(), points=pts.copy(),
                            n_started=len(pts), ref_anchor=pts.mean(axis=0),
