@@ -19,7 +19,9 @@ this period, see softtrack.ros.periodic.start_heap_trim); ``~memory_report`` and
 hours, off by default, see softtrack.ros.periodic.start_memory_report).
 
 Restarts: every AC definition (service, ``~initial_polygon``) is persisted in ``~state_dir``
-(polygon, image size and the frame it was drawn on; see ac_state.py).  A node that starts in the
+(polygon, image size and the frame it was drawn on; see ac_state.py).  ``set_constraint`` answers
+success only after the definition is checked as the tracker checks it (a refusal keeps the AC in
+use) and written, fsynced: a crash after the answer restores the new AC.  A node that starts in the
 same ROS session (the master's ``/run_id``: a respawn, or the launch restarted against a running
 roscore) defines the AC again on that frame and re-finds it in the current view by
 re-initialization; until then the constraint is published as not valid.  ``~restore``:
@@ -582,14 +584,19 @@ class TrackerNode:
         # closing joins its worker, which may be busy re-initializing: not on a frame's time
         threading.Thread(target=old.close, name="softtrack-close", daemon=True).start()
         current_stamp = current_msg.header.stamp
-        if prepared.via_keyframe or jumped or current_stamp < prepared.stamp:
+        with self.history_lock:
+            kept = list(self.history)
+        # tracked through every image since the drawn one, or not at all: the oldest kept image
+        # newer than the drawn one means some in between are gone (a slow answer, a time jump)
+        gap = not kept or kept[0][0] > prepared.stamp
+        refind = prepared.via_keyframe or jumped or current_stamp < prepared.stamp
+        if current_stamp == prepared.stamp and not jumped:
+            result = prepared.result
+        elif refind or gap:
             self.tracker.force_reinit()
             result = self.tracker.update(current_frame)
-        elif current_stamp == prepared.stamp:
-            result = prepared.result
         else:
-            with self.history_lock:
-                later = [m for s, m in self.history if prepared.stamp < s < current_stamp]
+            later = [m for s, m in kept if prepared.stamp < s < current_stamp]
             for m in later:
                 f = self.decoded(m, prepared.size)
                 if f is not None:
@@ -598,7 +605,7 @@ class TrackerNode:
         self.defined = True
         rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.2f s old%s",
                       len(prepared.polygon), (current_stamp - prepared.stamp).to_sec(),
-                      "; re-finding it now" if prepared.via_keyframe else "")
+                      "; re-finding it now" if refind or gap else "")
         return result
 
     # ------------------------------------------------------------------ persistence
