@@ -82,6 +82,7 @@ def scene_figures(data_dir: Path, out_file: Path, result: dict) -> dict:
         "blackout_recovery_frames": frames_of(after_blackout),
         "blackout_recovered": after_blackout is not None and after_blackout["frames"] is not None,
         "leave_recovery_frames": frames_of(after_leave),
+        "leave_recovered": after_leave is not None and after_leave["frames"] is not None,
         "instrument_frames_20_60": meta.get("frames_instrument_20_60pct"),
     }
 
@@ -132,9 +133,11 @@ def scenes_table(rows, scenes, methods, markdown=False) -> str:
                 else r["mean_jaccard_visible"] > r["bound"]
             blackout = fmt(r["blackout_recovery_frames"]) if r["blackout_recovered"] \
                 else "not recovered"
+            leave = fmt(r["leave_recovery_frames"]) if r.get("leave_recovered") \
+                else "not recovered"
             body.append((scene, r["split"], method, fmt(r["bound"]), fmt(r["mean_jaccard_visible"]),
                          {True: "yes", False: "no", None: "n/a"}[beats], fmt(r["f1_08_strict"]),
-                         fmt(r["f1_05_strict"]), blackout, fmt(r["leave_recovery_frames"]),
+                         fmt(r["f1_05_strict"]), blackout, leave,
                          fmt(r["low_cover_claimed_pct"], 1), fmt(r["hidden_claimed_pct"], 1),
                          fmt(r["ms_median"], 1), fmt(r["ms_p99"], 1)))
     return table(headers, body, markdown)
