@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src"))
 
 from softtrack import instruments  # noqa: E402
+from softtrack.cli import UserError  # noqa: E402
 from softtrack.config import TrackerConfig  # noqa: E402
 from softtrack.preprocess import resize  # noqa: E402
 from softtrack.synthetic import data_dir  # noqa: E402
@@ -53,7 +54,9 @@ def load_frame(view: str, index: int, scale: float) -> Tuple[np.ndarray, np.ndar
     color = cv2.imread(str(root / view / f"{index:04d}.jpg"), cv2.IMREAD_COLOR)
     truth = cv2.imread(str(root / VIEWS[view] / f"{index:04d}.png"), cv2.IMREAD_GRAYSCALE)
     if color is None or truth is None:
-        raise SystemExit(f"softtrack: error: tools frame {view}/{index:04d} or its mask is missing under {root}")
+        print(f"softtrack: error: tools frame {view}/{index:04d} or its mask is missing under {root}",
+              file=sys.stderr)
+        raise SystemExit(2)
     color = resize(color, scale)
     truth = cv2.resize(truth, (color.shape[1], color.shape[0]), interpolation=cv2.INTER_NEAREST) == 0
     return color, truth
@@ -106,6 +109,22 @@ def tune(config: TrackerConfig, frames) -> Tuple[dict, List[tuple]]:
 
 
 def main(argv=None) -> int:
+    try:
+        return run(argv)
+    except (UserError, ValueError) as exc:  # no footage, a bad --param
+        print(f"softtrack: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def param_value(text: str):
+    """A --param value: JSON (numbers, true/false), else the text itself."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def run(argv) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                     help="a TrackerConfig override (e.g. instrument_margin=0.03)")
@@ -118,7 +137,7 @@ def main(argv=None) -> int:
         key, sep, value = item.partition("=")
         if not sep:
             ap.error(f"--param needs KEY=VALUE, not {item!r}")
-        overrides[key] = json.loads(value)
+        overrides[key] = param_value(value)
     config = TrackerConfig.from_mapping(overrides)
     data = {(view, split): [load_frame(view, i, config.scale) for i in frames]
             for view in VIEWS for split, frames in (("tune", TUNE), ("held-out", HELD_OUT))}

@@ -136,20 +136,18 @@ def off_instruments(features: FeatureSet, instruments: Optional[np.ndarray]) -> 
     return FeatureSet(features.points[keep], features.responses[keep], desc)
 
 
-def covered_trackers(instruments: np.ndarray, before: np.ndarray, after: np.ndarray,
-                     alive: np.ndarray, window: int, instruments_before: Optional[np.ndarray] = None
-                     ) -> np.ndarray:
-    """Which trackers an instrument covers in the frame of mask ``instruments``: those Lucas-Kanade
-    followed (``alive``) to a point ``after`` on it, and those it lost whose ``window`` x ``window``
-    px LK window around their place ``before`` the instrument reaches, in this frame or in the one
-    before (``instruments_before``). LK fails on a window that an instrument enters or leaves (it
-    moves otherwise than the tissue): such a tracker is occluded, not lost, or an instrument
-    arriving over the AC, or leaving it, would fail the live fraction with trackers that are fine."""
+def covered_trackers(instruments: np.ndarray, near: np.ndarray, before: np.ndarray, after: np.ndarray,
+                     alive: np.ndarray, window: int) -> np.ndarray:
+    """Which trackers an instrument covers: those Lucas-Kanade followed (``alive``) to a point
+    ``after`` on ``instruments`` (this frame's mask), and those it lost whose ``window`` x ``window``
+    px LK window around their place ``before`` reaches ``near`` (where instruments are in this
+    frame or were in the one before). An instrument entering or leaving a window makes LK fail:
+    such a tracker is occluded, not lost, or an instrument arriving over the AC, or leaving it,
+    fails the live fraction with trackers that are fine."""
     alive = np.asarray(alive, bool)
     covered = on_mask(instruments, after) & alive
     lost = ~alive
     if lost.any():
-        either = instruments if instruments_before is None else cv2.bitwise_or(instruments, instruments_before)
-        reach = cv2.dilate(either, np.ones((window, window), np.uint8))
+        reach = cv2.dilate(near, np.ones((window, window), np.uint8))
         covered[lost] = on_mask(reach, np.asarray(before).reshape(-1, 2)[lost])
     return covered

@@ -35,8 +35,8 @@ import numpy as np
 from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector, shi_tomasi_corners
-from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, off_instruments, on_mask,
-                                  tissue_mask)
+from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, off_instruments,
+                                  on_mask, tissue_mask)
 from softtrack.model_buffer import ModelBuffer, Template, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.priority import lower_current_thread
@@ -185,7 +185,8 @@ class Tracker:
                 raise geometry.PolygonError(f"{self.last_visibility.describe()}: draw the AC on a frame "
                                             f"that shows the tissue")
         # no tracker, and no feature of the surgeon's template, on an instrument
-        mask = geometry.polygon_mask(poly, p.gray.shape) & tissue_mask(p.color, self.config, self._instruments(p))
+        mask = geometry.polygon_mask(poly, p.gray.shape) & tissue_mask(p.color, self.config,
+                                                                       self._instruments(p))
         features = detect(self._detector, feature_image(p, self.config), mask)
         points = features.points
         if len(points) < self.config.min_trackers:
@@ -387,7 +388,8 @@ class Tracker:
         if self._scene is None:
             return False
         # the instrument mask only in the frames that need it, once
-        tissue_of_this_frame = functools.cache(lambda: tissue_mask(p.color, self.config, self._instruments(p)))
+        tissue_of_this_frame = functools.cache(
+            lambda: tissue_mask(p.color, self.config, self._instruments(p)))
         pred = self._scene.update(p.gray, tissue_of_this_frame)
         if pred is None:
             if self._scene.lost:
@@ -471,11 +473,13 @@ class Tracker:
         w, hgt = p.size
         instruments = self._instruments(p)
         if instruments is not None:
-            covered = covered_trackers(instruments, tr.points, nxt, alive, cfg.lk_window,
-                                       self._instruments(self._prev))
+            # lost near an instrument now or in the frame before: LK lost it to the instrument
+            near = cv2.bitwise_or(instruments, self._instruments(self._prev))
+            covered = covered_trackers(instruments, near, tr.points, nxt, alive, cfg.lk_window)
             if covered.any():  # occluded, not lost: kept aside by their reference positions
                 tr.hidden_ref = np.vstack([tr.hidden_ref, tr.ref_points[covered]])
-                tr.points, tr.ref_points, nxt, alive = (a[~covered] for a in (tr.points, tr.ref_points, nxt, alive))
+                seen = ~covered
+                tr.points, tr.ref_points, nxt, alive = tr.points[seen], tr.ref_points[seen], nxt[seen], alive[seen]
                 if alive.any():  # the pile-up test restarts from the trackers still seen
                     tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
         if cfg.exits_are_not_losses:
@@ -511,7 +515,8 @@ class Tracker:
         tr.polygon, tr.h = polygon, motion.h
         self._last_area = area
         if len(tr.hidden_ref):
-            self._uncover(tr, motion.apply, instruments, p.size)
+            # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
+            self._uncover(tr, lambda q: geometry.transform_points(motion.h, q), instruments, p.size)
         if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
             self._replenish(p, motion)
         return True
@@ -520,7 +525,8 @@ class Tracker:
         """Adds corner trackers inside the current AC; their reference positions by the inverse
         of the fitted motion."""
         tr, cfg = self._track, self.config
-        mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, cfg, self._instruments(p))
+        mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, cfg,
+                                                                              self._instruments(p))
         for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
             cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
         # occluded trackers keep their places: they come back when the instrument has gone

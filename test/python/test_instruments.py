@@ -124,11 +124,15 @@ def test_on_mask_and_covered_fraction():
 def test_a_tracker_lost_where_an_instrument_reaches_its_window_is_covered_not_lost():
     mask = np.zeros((100, 100), np.uint8)
     mask[:, 60:] = 255
-    before = np.array([[50.0, 50.0], [20.0, 50.0], [70.0, 50.0]], np.float32)
+    near = np.zeros_like(mask)
+    near[:, 55:] = 255  # the instrument with its margin
+    before = np.array([[45.0, 50.0], [20.0, 50.0], [70.0, 50.0], [57.0, 40.0]], np.float32)
     after = before + 1
-    alive = np.array([False, False, True])
-    # lost 10 px from the instrument: within a 21 px LK window; lost far away: lost; followed onto it
-    assert instruments.covered_trackers(mask, before, after, alive, 21).tolist() == [True, False, True]
+    alive = np.array([False, False, True, True])
+    # lost 10 px from the margin: within a 21 px LK window; lost far away: lost; followed onto the
+    # instrument: covered; followed on the margin: still on tissue
+    assert instruments.covered_trackers(mask, near, before, after, alive, 21).tolist() == [
+        True, False, True, False]
 
 
 def test_thesis_preset_has_no_instrument_masking():
