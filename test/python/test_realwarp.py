@@ -228,3 +228,9 @@ def test_claimed_share_where_the_instrument_covers_less_than_half():
     out = {0: {"polygon": square}, 1: {"polygon": None}, 2: {"polygon": None},
            5: {"polygon": square}}
     assert low_cover_claimed_pct(gt, out) == pytest.approx(100 * 2 / 3)
+
+
+def test_a_deformation_that_could_fold_is_refused_before_writing():
+    steep = replace(rw.REAL_SCENES["real2"], deformation=3.0)
+    with pytest.raises(rw.RealWarpError, match="too steep"):
+        rw.make_scene("real2", definition=steep)

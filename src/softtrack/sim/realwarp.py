@@ -800,8 +800,15 @@ def make_scene(name: str, seed: int = 0, frames: Optional[int] = None,
     source_image = None
     if source is not None:
         source_image = load_source(Source(os.path.abspath(source)))
-    return RealWarpScene(definition, seed=seed, frames=frames,
-                         tools_dir=Path(tools_dir) if tools_dir else None, source_image=source_image)
+    scene = RealWarpScene(definition, seed=seed, frames=frames,
+                          tools_dir=Path(tools_dir) if tools_dir else None, source_image=source_image)
+    # checked before anything is written: a seed whose bumps pile up could fold the tissue
+    scene.max_deformation_gradient = max(scene.max_gradient(i) for i in range(0, scene.frames, 10))
+    if scene.max_deformation_gradient >= MAX_DEFORMATION_GRADIENT:
+        raise RealWarpError(f"seed {seed} makes {name}'s deformation too steep"
+                            f" ({scene.max_deformation_gradient:.2f} >= {MAX_DEFORMATION_GRADIENT}:"
+                            " close to folding); choose another --seed")
+    return scene
 
 
 def write_scene(scene: RealWarpScene, out_dir: str, progress=None, source: Optional[str] = None) -> dict:
@@ -814,7 +821,10 @@ def write_scene(scene: RealWarpScene, out_dir: str, progress=None, source: Optio
     rng = np.random.default_rng(definition.base_seed * 7919 + scene.seed)
     drawn_rounded = np.round(scene.drawn, 3)
     resampled = resample_polygon(drawn_rounded)
-    bounds, coverage, max_grad = [], [], 0.0
+    bounds, coverage = [], []
+    max_grad = getattr(scene, "max_deformation_gradient", None)
+    if max_grad is None:
+        max_grad = max(scene.max_gradient(i) for i in range(0, scene.frames, 10))
     counts: Dict[str, int] = {}
     from concurrent.futures import ThreadPoolExecutor
     pool = ThreadPoolExecutor(max_workers=2)
@@ -829,8 +839,6 @@ def write_scene(scene: RealWarpScene, out_dir: str, progress=None, source: Optio
                     raise OSError(f"cannot write frames to {out / 'left'}")
                 pending = pending[-4:]
             present = truth.visibility in ("SAV", "PO")
-            if i % 10 == 0:
-                max_grad = max(max_grad, scene.max_gradient(i))
             if present:
                 bounds.append(best_homography_jaccard(resampled, truth.polygon, scene.size))
             coverage.append(truth.instrument_fraction)
