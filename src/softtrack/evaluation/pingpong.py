@@ -217,7 +217,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--out", default="pingpong-out", metavar="DIR")
     parser.add_argument("--methods", default=",".join(METHODS), metavar="LIST")
     parser.add_argument("--clip", default=None, metavar="DIR",
-                        help="folder of the clip's frames (default: the shared davinci_stereo/clip/left)")
+                        help="folder of the clip's frames"
+                             " (default: the shared davinci_stereo/clip/left)")
     parser.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     args = parser.parse_args(argv)
     try:

@@ -232,7 +232,8 @@ class Instrument:
     source: str
 
 
-def load_instrument(tools_dir: Path, frame_name: str, flip: Tuple[bool, bool] = (False, False)) -> Instrument:
+def load_instrument(tools_dir: Path, frame_name: str,
+                    flip: Tuple[bool, bool] = (False, False)) -> Instrument:
     """The irrigator of tools frame ``frame_name`` (left view): the largest cut-out piece
     touching the border in the frame's right half; mirrored as ``flip`` says."""
     tools_dir = Path(tools_dir)
@@ -449,7 +450,8 @@ class RealWarpScene:
         self.tool_matrix = None
         if with_instrument:
             if instrument is None:
-                tools = Path(tools_dir) if tools_dir is not None else data_dir() / "davinci_stereo" / "tools"
+                tools = (Path(tools_dir) if tools_dir is not None
+                         else data_dir() / "davinci_stereo" / "tools")
                 instrument = load_instrument(tools, definition.tools_frame, definition.tool_flip)
             self.instrument = instrument
             self._place_instrument(instrument)
@@ -486,7 +488,8 @@ class RealWarpScene:
         if tau < h1:  # oscillates in depth: the coverage varies while it holds
             phase = (tau - h0) * self.duration_s * 2 * math.pi * 0.5
             return hold_depth * 0.5 * (1 - math.cos(phase))
-        return keyed(tau, [(w0, hold_depth * 0.5 * (1 - math.cos((h1 - h0) * self.duration_s * math.pi))),
+        last = hold_depth * 0.5 * (1 - math.cos((h1 - h0) * self.duration_s * math.pi))
+        return keyed(tau, [(w0, last),
                            (w1, out)])
 
     def _place_instrument(self, instrument: Instrument) -> None:
@@ -499,7 +502,8 @@ class RealWarpScene:
         self.tool_axis_out = instrument.axis_out.copy()
         self.tool_tip = np.array([k * instrument.tip[0] + tx, k * instrument.tip[1] + ty])
 
-    def tool_layer(self, tau: float, alpha_only: bool = False) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    def tool_layer(self, tau: float,
+                   alpha_only: bool = False) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """(colour, alpha) of the instrument in frame pixels at ``tau``, None when out
         (colour None with ``alpha_only``)."""
         if self.instrument is None:
@@ -523,7 +527,8 @@ class RealWarpScene:
         if alpha is None:
             return 0.0
         inside = rasterize(polygon, self.size)
-        return float(np.count_nonzero(inside & (alpha >= COVERED_ALPHA)) / max(1.0, polygon_area(polygon)))
+        covered = np.count_nonzero(inside & (alpha >= COVERED_ALPHA))
+        return float(covered / max(1.0, polygon_area(polygon)))
 
     def _place_ac(self, shape: np.ndarray, rng) -> np.ndarray:
         """The AC's centre: on the instrument's axis beyond its tip, where the tip at mid-depth
@@ -595,7 +600,9 @@ class RealWarpScene:
             drags.append(Drag(point, 0.75 * r, keys, h1 - 0.02, self.duration_s))
             # the same after the blackout: the AC is found again on tissue pulled out of shape
             b = self.blackout_frames.start / self.frames if self.blackout_frames else 0.62
-            vec2 = 0.35 * r * scale * np.array([math.cos(rng.uniform(0, 6.3)), math.sin(rng.uniform(0, 6.3))])
+            # a drag of up to 0.5 radii in a random direction (two draws: the scenes as published)
+            vec2 = 0.35 * r * scale * np.array([math.cos(rng.uniform(0, 6.3)),
+                                                math.sin(rng.uniform(0, 6.3))])
             keys2 = [(b - 0.01, (0.0, 0.0)), (b + 0.04, tuple(vec2)), (b + 0.10, tuple(vec2))]
             drags.append(Drag(near(0.7), 0.8 * r, keys2, b + 0.10, self.duration_s))
         self.deformation = Deformation(radials, pulses, waves, drags)
@@ -610,7 +617,8 @@ class RealWarpScene:
         pan2 = tuple(rng.uniform(-0.04, 0.04, 2) * self.size)
         pan_keys = [(0.0, (0.0, 0.0)), (0.40, (0.0, 0.0)), (0.50, pan1), (0.56, (0.0, 0.0)),
                     (b0, (0.0, 0.0)), (b0 + 0.05, pan2), (l0, pan2)]
-        roll_keys = [(0.0, 0.0), (0.40, 0.0), (0.48, roll1), (0.56, 0.0), (b0, 0.0), (b0 + 0.05, -0.5 * roll1),
+        roll_keys = [(0.0, 0.0), (0.40, 0.0), (0.48, roll1), (0.56, 0.0), (b0, 0.0),
+                     (b0 + 0.05, -0.5 * roll1),
                      (l0, -0.5 * roll1), (l3, 0.0)]
         zoom_keys = [(0.0, 1.0), (0.44, 1.0), (0.52, 1.15), (0.58, 1.0), (b0 + 0.05, 0.92)]
         if self.definition.leave_view:
@@ -626,7 +634,8 @@ class RealWarpScene:
         c, W, H = self.ac_center, self.width, self.height
         z = self.centre + zoom * (c - self.centre)  # AC centre after the zoom, before the pan
         gap = 1.6 * zoom * self.radius
-        options = [(-(z[0] + gap), 0.0), (W + gap - z[0], 0.0), (0.0, -(z[1] + gap)), (0.0, H + gap - z[1])]
+        options = [(-(z[0] + gap), 0.0), (W + gap - z[0], 0.0),
+                   (0.0, -(z[1] + gap)), (0.0, H + gap - z[1])]
         # the nearest side of the un-zoomed AC leaves first: the smallest pan
         return min(options, key=lambda p: abs(p[0]) + abs(p[1]))
 
@@ -675,8 +684,9 @@ class RealWarpScene:
         ys, xs = np.mgrid[0:self.height:step, 0:self.width:step].astype(np.float64)
         z = np.stack([xs, ys], axis=-1)
         h = 0.5
-        ex = (self.deformation.field(z + [h, 0], tau, t) - self.deformation.field(z - [h, 0], tau, t)) / (2 * h)
-        ey = (self.deformation.field(z + [0, h], tau, t) - self.deformation.field(z - [0, h], tau, t)) / (2 * h)
+        field = self.deformation.field
+        ex = (field(z + [h, 0], tau, t) - field(z - [h, 0], tau, t)) / (2 * h)
+        ey = (field(z + [0, h], tau, t) - field(z - [0, h], tau, t)) / (2 * h)
         jac = np.stack([ex, ey], axis=-1)  # (..., 2 components, 2 derivatives)
         return float(np.linalg.norm(jac.reshape(-1, 2, 2), ord=2, axis=(1, 2)).max())
 
@@ -761,7 +771,8 @@ def bound_from_scene_dir(scene_dir: Path) -> Optional[float]:
     """The best-homography bound of a written scene (polygon.json and gt.jsonl)."""
     scene_dir = Path(scene_dir)
     drawn = np.asarray(json.loads((scene_dir / "polygon.json").read_text())["polygon"], np.float64)
-    polygons = [json.loads(line)["polygon"] for line in (scene_dir / "gt.jsonl").read_text().splitlines()]
+    lines = (scene_dir / "gt.jsonl").read_text().splitlines()
+    polygons = [json.loads(line)["polygon"] for line in lines]
     meta = json.loads((scene_dir / "scene.json").read_text())
     return best_homography_bound(drawn, polygons, (meta["width"], meta["height"]))
 
