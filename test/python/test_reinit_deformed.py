@@ -88,10 +88,14 @@ def max_slope(strength):
     return float(max(np.abs(gx).max(), np.abs(gy).max()))
 
 
-@pytest.fixture(scope="module")
-def scene():
+#: a flat instrument-grey box (x0, y0, x1, y1) over about a quarter of the AC after the blackout
+INSTRUMENT_BOX = (400, 150, 520, 420)
+
+
+def make_scene(instrument=None):
     """(frames, truths): BEFORE frames of the source, BLACKOUT black ones while the tissue deforms
-    and the camera pans, AFTER frames of the deformed, panned tissue (truth None when black)."""
+    and the camera pans, AFTER frames of the deformed, panned tissue (truth None when black),
+    with ``instrument`` (x0, y0, x1, y1) painted over them (the truth is the tissue's AC)."""
     source = source_frame()
     rng = np.random.default_rng(17)
     frames, truths = [], []
@@ -103,9 +107,18 @@ def scene():
         truths.append(None)
     for k in range(AFTER):  # still settling: the last tenth of the motion in the frames after
         s = 0.9 + 0.1 * k / (AFTER - 1)
-        frames.append(render(source, s, rng))
+        frame = render(source, s, rng)
+        if instrument is not None:
+            x0, y0, x1, y1 = instrument
+            frame[y0:y1, x0:x1] = (150, 150, 155)
+        frames.append(frame)
         truths.append(true_polygon(s))
     return frames, truths
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene()
 
 
 def synchronous_realtime_config(**changes):
@@ -158,6 +171,25 @@ def test_the_ac_is_found_again_after_a_blackout_on_deformed_tissue(scene):
     assert j > bound, f"re-found with Jaccard {j:.3f}, the best homography reaches {bound:.3f}"
     # and every AC claimed from then on is right, not only the first
     assert min(jj for _, jj in claimed) >= 0.8
+
+
+def test_the_ac_is_found_again_with_an_instrument_over_a_quarter_of_it():
+    frames, truths = make_scene(INSTRUMENT_BOX)
+    x0, y0, x1, y1 = INSTRUMENT_BOX
+    size = (frames[0].shape[1], frames[0].shape[0])
+    ac = geometry.polygon_mask(truths[-1], (size[1], size[0])) > 0
+    assert 0.2 < ac[y0:y1, x0:x1].sum() / ac.sum() < 0.3
+    tracker = Tracker(synchronous_realtime_config())
+    try:
+        tracker.init(frames[0], POLYGON)
+        results = [None] + [tracker.update(f) for f in frames[1:]]
+    finally:
+        tracker.close()
+    first = BEFORE + BLACKOUT
+    claimed = [(i, jaccard(results[i].polygon, truths[i], size)) for i in range(first, len(frames))
+               if results[i].polygon is not None]
+    assert claimed and claimed[0][0] - first < 5, "not re-found within 5 frames of the blackout"
+    assert min(j for _, j in claimed) >= 0.8
 
 
 def other_tissue_frames(source):
