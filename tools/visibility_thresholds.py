@@ -39,10 +39,15 @@ def central_ac(w: int, h: int) -> np.ndarray:
     return np.array([[0.35 * w, 0.35 * h], [0.65 * w, 0.35 * h], [0.65 * w, 0.65 * h], [0.35 * w, 0.65 * h]])
 
 
+#: the width frames are judged at (--width): 640, the tracker's processing scale of a 1280-wide
+#: camera through the CLI; 320 in the ROS pipeline (the rectified image is downsampled by 2 first)
+WIDTH = [640]
+
+
 def at_640(img):
-    """``img`` at 640 px wide (the tracker's processing scale of a 1280-wide camera), and the scale."""
-    s = 640.0 / img.shape[1]
-    return cv2.resize(img, (640, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA), s
+    """``img`` at WIDTH px wide, and the scale."""
+    s = float(WIDTH[0]) / img.shape[1]
+    return cv2.resize(img, (WIDTH[0], int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA), s
 
 
 def real_frames():
@@ -105,7 +110,7 @@ CONDITIONS = [
 
 def real_table(config: TrackerConfig) -> None:
     frames = list(real_frames())
-    print(f"real frames: {len(frames)} ({DATA})")
+    print(f"real frames: {len(frames)} ({DATA}), judged at {WIDTH[0]} px wide")
     print(f"{'condition':12} {'set':7} {'frames':>6} {'fired':>5}  {'frame share':>11} {'AC share':>8}")
     rng = np.random.default_rng(0)
     for name, degrade, must_fire in CONDITIONS:
@@ -162,9 +167,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim", action="store_true", help="also simulator exp3/exp5 through their smoke")
     ap.add_argument("--repeat", type=int, default=2000, help="calls timed")
+    ap.add_argument("--width", type=int, default=640, help="width the frames are judged at (default 640)")
     args = ap.parse_args()
+    WIDTH[0] = args.width
     config = TrackerConfig()
-    print(f"thresholds: block {config.visibility_block} px, dark < {config.visibility_dark}, white >= "
+    print(f"thresholds: {config.visibility_blocks_across} blocks across, dark < {config.visibility_dark}, white >= "
           f"{config.visibility_saturated}, saturation >= {config.visibility_min_saturation}, detail >= "
           f"{config.visibility_min_contrast}, usable share >= {config.visibility_min_fraction}")
     real_table(config)

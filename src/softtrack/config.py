@@ -161,7 +161,8 @@ class TrackerConfig:
     # --- visibility (softtrack.visibility; not in the thesis, both presets) ---------------------
     #: no AC is claimed on a frame without usable tissue texture (near black, blown out, dense
     #: smoke), and nothing is tracked into it or learnt from it: the tracker takes it as a
-    #: black-out. Blocks of visibility_block px of the processed frame are judged; a block is
+    #: black-out. The processed frame is judged in visibility_blocks_across blocks across its
+    #: width (8 px at 640, 4 px at 320: the same detail at any resolution); a block is
     #: usable with a mean luminance >= visibility_dark, its darkest channel's mean below
     #: visibility_saturated (not white) and detail (block means less their 5x5 mean) spanning
     #: >= visibility_min_contrast grey levels over 3x3 blocks. Chosen on ../shared/data at 640 px
@@ -171,9 +172,10 @@ class TrackerConfig:
     #: and >= 0.98 of the AC's; darkened to 10 % <= 0.07 of the frame's; blown out (x6 + 40)
     #: <= 0.29; behind 95 % haze <= 0.23; behind 70 % haze >= 0.52 and >= 0.64 of the AC's. On the
     #: simulator it fires only where the AC is totally hidden by exp3's dense smoke, never in the
-    #: light smoke of exp3 or exp5.
+    #: light smoke of exp3 or exp5 Judged at 320 wide (the ROS pipeline; --width 320) the same
+    #: conditions fire or not alike.
     visibility_check: bool = True
-    visibility_block: int = 8
+    visibility_blocks_across: int = 80
     visibility_dark: float = 16.0
     visibility_saturated: float = 250.0
     visibility_min_contrast: float = 4.0
@@ -376,8 +378,8 @@ class TrackerConfig:
                              f"{self.reacquire_max_area_change}")
         if not 0.0 < self.fewer_hops_inlier_share <= 1.0:
             raise ValueError(f"fewer_hops_inlier_share must be in (0, 1], not {self.fewer_hops_inlier_share}")
-        if self.visibility_block < 2 or not 0.0 <= self.visibility_min_fraction <= 1.0:
-            raise ValueError("visibility_block must be >= 2 and visibility_min_fraction in [0, 1]")
+        if self.visibility_blocks_across < 8 or not 0.0 <= self.visibility_min_fraction <= 1.0:
+            raise ValueError("visibility_blocks_across must be >= 8 and visibility_min_fraction in [0, 1]")
         if self.refind_motion_model not in MOTION_MODELS:
             raise ValueError(f"refind_motion_model must be one of {', '.join(MOTION_MODELS)}, not "
                              f"{self.refind_motion_model!r}")

@@ -5,7 +5,8 @@ shows nothing, yet the tracker's pre-processing equalizes its histogram and Luca
 "tracking" the amplified noise: on a bag with 17-18 such frames the AC stayed ``valid=true``.
 
 The test is cheap (it runs on every frame) and coarse on purpose: the processed colour frame is
-averaged into blocks of ``visibility_block`` px, and a block has usable texture when
+averaged into ``visibility_blocks_across`` blocks across its width (square; 8 px at 640 wide),
+and a block has usable texture when
 
 * its mean luminance is at least ``visibility_dark`` (not black),
 * its darkest channel's mean is below ``visibility_saturated`` (not blown out to white),
@@ -53,14 +54,20 @@ class Visibility:
         return f"no usable tissue texture ({self.reason}): {self.frame_fraction:.0%} of the frame's blocks{ac}"
 
 
+def block_size(width: int, config: TrackerConfig) -> int:
+    """The side of a block in pixels of a frame ``width`` wide: ``visibility_blocks_across`` across
+    it (the thresholds were chosen at 640 px wide, 8 px blocks), at least 2."""
+    return max(2, int(round(width / config.visibility_blocks_across)))
+
+
 def usable_blocks(color: np.ndarray, config: TrackerConfig) -> tuple:
-    """Per block of ``config.visibility_block`` px of the BGR frame ``color``: (usable, dark,
+    """Per block (block_size) of the BGR frame ``color``: (usable, dark,
     saturated) boolean arrays of shape (rows, columns); partial blocks at the edges are left out."""
-    b = config.visibility_block
+    b = block_size(color.shape[1], config)
     h, w = color.shape[:2]
     rows, cols = max(1, h // b), max(1, w // b)
-    # every second row of each block is averaged (a view, no copy): half the cost (the mean of 32
-    # pixels still averages sensor noise out), 0.1-0.15 ms of a 640x360 frame's 0.3 ms
+    # every second row of each block is averaged (a view, no copy): half the cost, and the mean of
+    # half a block's pixels still averages sensor noise out
     means = cv2.resize(color[:rows * b:2, :cols * b], (cols, rows), interpolation=cv2.INTER_AREA)
     lum = cv2.cvtColor(means, cv2.COLOR_BGR2GRAY)
     dark = lum < config.visibility_dark
@@ -90,7 +97,7 @@ def judge_visibility(color: np.ndarray, polygon: Optional[np.ndarray], config: T
     frame_fraction = float(usable.mean())
     ac_fraction, inside = None, None
     if polygon is not None:
-        b = config.visibility_block
+        b = block_size(color.shape[1], config)
         inside = np.zeros(usable.shape, np.uint8)
         # block (r, c) covers pixels [c*b, (c+1)*b): its centre is at (c + 0.5) * b
         cv2.fillPoly(inside, [np.round(np.asarray(polygon, np.float64) / b - 0.5).astype(np.int32)], 1)

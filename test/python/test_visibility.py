@@ -72,36 +72,49 @@ def haze(img, opacity, rng):
     return np.clip(out + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
 
 
-def test_real_frames_and_the_white_irrigator_show_texture(real_frames):
+@pytest.mark.parametrize("width", [640, 320])
+def test_real_frames_and_the_white_irrigator_show_texture(real_frames, width):
     for name, img, ac in real_frames:
-        v = judge_visibility(img, ac, CONFIG)
+        v = judged(img, ac, width)
         assert v.usable, f"{name}: {v.describe()}"
         # well above the bound (visibility_min_fraction 0.3): the irrigator's blocks, colourless, do
         # not count (84-100 % of the tools AC's blocks are usable)
         assert v.ac_fraction is not None and v.ac_fraction >= 0.6, f"{name}: {v}"
 
 
+def judged(img, ac, width):
+    """judge_visibility at ``width`` (640: a 1280-wide camera through the CLI; 320: the ROS pipeline,
+    whose rectified image is downsampled by 2 before the tracker halves it)."""
+    if width != img.shape[1]:
+        s = width / img.shape[1]
+        img = cv2.resize(img, (width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+        ac = ac * s
+    return judge_visibility(img, ac, CONFIG)
+
+
+@pytest.mark.parametrize("width", [640, 320])
 @pytest.mark.parametrize("kind, degrade, reason", [
     ("darkened to 5 %", lambda im, rng: darken(im, 0.05, rng), "dark"),
     ("darkened to 10 %", lambda im, rng: darken(im, 0.10, rng), None),
     ("blown out to white", lambda im, rng: blow_out(im, 8.0, rng), "saturated"),
     ("behind dense smoke", lambda im, rng: haze(im, 0.95, rng), "flat"),
 ])
-def test_frames_that_show_nothing_are_refused(real_frames, kind, degrade, reason):
+def test_frames_that_show_nothing_are_refused(real_frames, kind, degrade, reason, width):
     rng = np.random.default_rng(0)
     for name, img, ac in real_frames:
-        v = judge_visibility(degrade(img, rng), ac, CONFIG)
+        v = judged(degrade(img, rng), ac, width)
         assert not v.usable, f"{name} {kind}: judged usable ({v})"
         if reason:
             assert v.reason == reason, f"{name} {kind}: {v.describe()}"
         assert "no usable tissue texture" in v.describe()
 
 
+@pytest.mark.parametrize("width", [640, 320])
 @pytest.mark.parametrize("opacity", [0.5, 0.7])
-def test_light_smoke_keeps_the_texture(real_frames, opacity):
+def test_light_smoke_keeps_the_texture(real_frames, opacity, width):
     rng = np.random.default_rng(0)
     for name, img, ac in real_frames:
-        v = judge_visibility(haze(img, opacity, rng), ac, CONFIG)
+        v = judged(haze(img, opacity, rng), ac, width)
         assert v.usable, f"{name} behind {opacity:.0%} haze: {v.describe()}"
 
 
@@ -211,4 +224,6 @@ def test_the_check_can_be_turned_off_and_is_in_both_presets():
         assert TrackerConfig.preset(mode).visibility_check
     with pytest.raises(ValueError, match="visibility"):
         TrackerConfig(visibility_min_fraction=1.5)
+    with pytest.raises(ValueError, match="visibility"):
+        TrackerConfig(visibility_blocks_across=4)
     assert json.dumps(TrackerConfig.preset("thesis", visibility_check=False).to_dict())
