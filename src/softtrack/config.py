@@ -135,16 +135,19 @@ class TrackerConfig:
     #: displacement field so that the polygon's vertices follow the tissue's local motion: "mls"
     #: (moving least squares, affine) or "tps" (regularised thin-plate spline). Chosen on real
     #: frames under known non-rigid warps (tools/eval_motion_model.py: surgt_stereo left 0000 and
-    #: davinci_stereo clip 0000, 3 warps each, 120 frames, realtime): mean Jaccard homography 0.827
-    #: (lost once), mls 0.936, tps 0.964, against best-homography bounds of 0.928-0.948.
+    #: davinci_stereo clip 0000, 3 warps each, 120 frames, realtime, 17 Dec): mean Jaccard
+    #: homography 0.851 (lost the AC once), mls 0.940, tps 0.968, best-homography bounds
+    #: 0.928-0.948; held out (surgt right 0009, davinci clip 0120): 0.880 / 0.943 / 0.970.
+    #: On the real-texture benchmark (softtrack.sim.realwarp, seed 0) tps against homography:
+    #: real1 0.769 / 0.725, real2 0.582 / 0.550 (there the instrument and blackout dominate).
     motion_model: str = "tps"
     #: deformable models: a tracker whose residual from the homography exceeds this fraction of
-    #: the AC's size (square root of its trackers' hull area) does not vote on the field (same
-    #: scenes: 0.15 0.960, 0.25 0.964, 0.4 0.965: a bound against outliers that costs nothing)
+    #: the AC's size (square root of its trackers' hull area) does not vote on the field (tuning
+    #: scenes, an earlier version of the outlier filter: 0.15 0.960, 0.25 0.964, 0.4 0.965)
     deform_max_residual: float = 0.25
     #: deformable models: the field's smoothing, "mls": the weights' softening length as a
     #: fraction of the AC's size; "tps": the spline's regularisation (AC size units squared).
-    #: Same scenes, tps: 0.03 0.969, 0.1 0.964, 0.3 0.956, 1.0 0.942 (mls 0.04: 0.942).
+    #: Tuning scenes, tps: 0.03 0.968, 0.1 0.964 (earlier version: 0.3 0.956, 1.0 0.942).
     deform_stiffness: float = 0.03
 
     # --- 4. failure detection -----------------------------------------------------------------

@@ -30,9 +30,11 @@ import cv2
 import numpy as np
 
 from softtrack import geometry
+from softtrack.config import MOTION_MODELS  # noqa: F401  (re-exported: config holds the one list)
 
-from softtrack.config import MOTION_MODELS  # noqa: E402,F401  (the one list: config validates it)
 DEFORMABLE_MODELS = ("mls", "tps")
+__all__ = ["MOTION_MODELS", "DEFORMABLE_MODELS", "Motion", "DeformableMotion", "fit", "is_fold_free",
+           "is_simple", "densify", "locally_consistent"]
 
 #: neighbours a tracker's residual is compared with (it must agree with half of them to vote)
 _NEIGHBOURS = 8
