@@ -6,58 +6,34 @@
               /softtrack/constraint_points, /softtrack/constraint_marker,
               /softtrack/tool_distance, /softtrack/tool_distance_markers. -->
 <launch>
-  <arg name="stereo_rig_name" default="jhu_daVinci"/>
-  <arg name="rviz" default="true"/>
-  <!-- a polygon.json path, or an inline [[x, y], ...] list, in pixels of the full-resolution left image -->
-  <arg name="initial_polygon" default=""/>
-  <arg name="bag" default=""/>
-  <arg name="bag_rate" default="1.0"/>
-  <arg name="bag_args" default=""/>
-  <!-- how long (s) the bag is held for the pipeline to be ready before the gate gives up (one error line) -->
-  <arg name="bag_gate_timeout" default="120"/>
-  <!-- true when the images are already rectified (softtrack's simulator bags are) -->
-  <arg name="rectified" default="false"/>
-  <!-- the cloud, the rectified image and so the tracker work at 1/downsampling_factor resolution -->
-  <arg name="downsampling_factor" default="2"/>
-  <arg name="mode" default="realtime"/>
-  <!-- rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/') -->
-  <arg name="camera_frame" default="left_frame"/>
-  <arg name="rviz_args" default=""/>
-  <!-- a command rviz runs under, e.g. one that sets DISPLAY (the rostests' on_test_display.sh) -->
-  <arg name="rviz_launch_prefix" default=""/>
-  <!-- killed nodes come back (the nodelets reload into a respawned manager once their bond to the
-       dead one times out, ~4 s); the tracker node restores its persisted AC from state_dir -->
-  <arg name="respawn" default="true"/>
-  <!-- where the tracker node persists the AC definition ('' = $ROS_HOME/softtrack); restore:
-       session (a node restarted under the same roscore restores it), always, never -->
-  <arg name="state_dir" default=""/>
-  <arg name="restore" default="session"/>
-  <!-- instrument tips (tf frames) whose distance to the constraint is published -->
-  <arg name="tool_frames" default="[psm1_tool_tip, psm2_tool_tip]"/>
-  <arg name="warn_distance" default="0.015"/>
-  <arg name="stop_distance" default="0.006"/>
-  <arg name="tool_distance" default="true"/>
-  <!-- the stereo matcher's threads (lower priority than the tracker: they split the image in stripes),
-       and OpenCV's own pool in the matcher's process (0 = 1 thread when matching_threads > 1) -->
-  <arg name="matching_threads" default="2"/>
-  <arg name="opencv_threads" default="0"/>
-  <!-- stereo matching in a child process of the manager, in a scheduling group of its own
-       (true: the tracker's latency does not pay for matching), or in the manager's process (false:
-       more clouds when the cores are contended): see README, "Latency and overload" -->
-  <arg name="matching_process" default="true"/>
-  <!-- how far matching yields to the tracker (0-19): the nice of the child's scheduling group, or
-       of the matching thread in the manager -->
-  <arg name="matching_nice" default="10"/>
-  <!-- the shortest interval between two frames of one camera that ApproximateTime may assume (s):
-       0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less -->
-  <arg name="sync_lower_bound" default="0.02"/>
-  <!-- the most the four stamps of a stereo set may differ (s): the dVRK stamps its cameras apart by
-       a few ms; it must stay below one frame period, or a lost image is replaced by its neighbour -->
-  <arg name="max_stamp_difference" default="0.02"/>
-  <!-- diagnosis of memory over hours: a folder where the Python nodes append tracemalloc reports
-       every memory_report_period s ('' = off: tracing slows every allocation) -->
-  <arg name="memory_report_dir" default=""/>
-  <arg name="memory_report_period" default="60.0"/>
+  <arg name="stereo_rig_name" default="jhu_daVinci" doc="the dVRK camera namespace: inputs /NAME/{left,right}/{image_raw,camera_info}"/>
+  <arg name="rviz" default="true" doc="start rviz with rviz/softtrack.rviz"/>
+  <arg name="initial_polygon" default="" doc="a polygon.json path, or an inline [[x, y], ...] list, in pixels of the full-resolution left image"/>
+  <arg name="bag" default="" doc="a recorded bag to play instead of live cameras (played with --clock; use_sim_time is set)"/>
+  <arg name="bag_rate" default="1.0" doc="rosbag play --rate"/>
+  <arg name="bag_args" default="" doc="more rosbag play arguments (e.g. --loop)"/>
+  <arg name="bag_gate_timeout" default="120" doc="how long (s) the bag is held for the pipeline to be ready before the gate gives up (one error line)"/>
+  <arg name="rectified" default="false" doc="true when the images are already rectified (softtrack's simulator bags are)"/>
+  <arg name="downsampling_factor" default="2" doc="the cloud, the rectified image and so the tracker work at 1/downsampling_factor resolution"/>
+  <arg name="mode" default="realtime" doc="tracker preset: realtime or thesis"/>
+  <arg name="camera_frame" default="left_frame" doc="rviz's fixed frame: the left camera's optical frame, as in camera_info (without a leading '/')"/>
+  <arg name="rviz_args" default="" doc="more rviz arguments (e.g. --opengl 210 under Xvfb)"/>
+  <arg name="rviz_launch_prefix" default="" doc="a command rviz runs under, e.g. one that sets DISPLAY (the rostests' on_test_display.sh)"/>
+  <arg name="respawn" default="true" doc="killed nodes come back (the nodelets reload into a respawned manager once their bond to the dead one times out, ~4 s); the tracker node restores its persisted AC from state_dir"/>
+  <arg name="state_dir" default="" doc="where the tracker node persists the AC definition ('' = $ROS_HOME/softtrack)"/>
+  <arg name="restore" default="session" doc="which persisted AC a starting tracker node restores: session (same roscore's run_id), always, never"/>
+  <arg name="tool_frames" default="[psm1_tool_tip, psm2_tool_tip]" doc="instrument tips (tf frames) whose distance to the constraint is published"/>
+  <arg name="warn_distance" default="0.015" doc="tool distance (m) at or below which a tip is WARN"/>
+  <arg name="stop_distance" default="0.006" doc="tool distance (m) at or below which a tip is STOP"/>
+  <arg name="tool_distance" default="true" doc="start the tool-distance node"/>
+  <arg name="matching_threads" default="2" doc="the stereo matcher's threads (lower priority than the tracker: they split the image in stripes)"/>
+  <arg name="opencv_threads" default="0" doc="OpenCV's own thread pool in the matcher's process (0 = 1 thread when matching_threads &gt; 1)"/>
+  <arg name="matching_process" default="true" doc="stereo matching in a child process of the manager, in a scheduling group of its own (true: the tracker's latency does not pay for matching), or in the manager's process (false: more clouds when the cores are contended): see docs/ros.md, &quot;Latency and overload&quot;"/>
+  <arg name="matching_nice" default="10" doc="how far matching yields to the tracker (0-19): the nice of the child's scheduling group, or of the matching thread in the manager"/>
+  <arg name="sync_lower_bound" default="0.02" doc="the shortest interval between two frames of one camera that ApproximateTime may assume (s): 0.02 suits cameras up to 50 Hz; faster input (the soak's 2x-overload run) needs less"/>
+  <arg name="max_stamp_difference" default="0.02" doc="the most the four stamps of a stereo set may differ (s): the dVRK stamps its cameras apart by a few ms; it must stay below one frame period, or a lost image is replaced by its neighbour"/>
+  <arg name="memory_report_dir" default="" doc="diagnosis of memory over hours: a folder where the Python nodes append tracemalloc reports every memory_report_period s ('' = off: tracing slows every allocation)"/>
+  <arg name="memory_report_period" default="60.0" doc="seconds between two tracemalloc reports (with memory_report_dir)"/>
 
   <param name="use_sim_time" value="true" if="$(eval bag != '')"/>
   <!-- the bag starts paused and bag_gate resumes it once the tracker node (warm) and the dense cloud

@@ -17,7 +17,7 @@ def test_every_tracker_parameter_is_a_row_with_its_default_and_thesis_value():
     from softtrack.config import THESIS_OVERRIDES, TrackerConfig
     import dataclasses
 
-    table = (REPO / "docs" / "parameters.md").read_text()
+    table = (REPO / "docs" / "parameters.md").read_text().split("## Tracker parameters", 1)[1]
     for f in dataclasses.fields(TrackerConfig):
         row = next((line for line in table.splitlines() if line.startswith(f"| `{f.name}` |")), None)
         assert row is not None, f"{f.name} has no row"
@@ -36,9 +36,17 @@ def test_check_fails_when_the_table_is_stale(tmp_path):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     stale = tmp_path / "parameters.md"
-    stale.write_text(module.render().replace("`0.5`", "`0.25`", 1))
+    stale.write_text(module.render().replace("| `0.5` |", "| `0.25` |", 1))
     module.OUTPUT = stale
-    module.REPO = tmp_path
     assert module.main(["--check"]) == 1
     module.main([])
     assert module.main(["--check"]) == 0
+
+
+def test_every_launch_argument_is_documented():
+    # roslaunch --ros-args prints each argument's doc; one without it says "undocumented"
+    import xml.etree.ElementTree as ET
+
+    args = ET.parse(str(REPO / "launch" / "dvrk.launch")).getroot().findall("arg")
+    assert args
+    assert [a.get("name") for a in args if not (a.get("doc") or "").strip()] == []
