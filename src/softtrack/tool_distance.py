@@ -3,8 +3,8 @@
 Pure functions (numpy/scipy, no ROS): a k-d tree over the constraint's 3D points, the closest point
 and the direction away from it, the safety level from two thresholds on a lower bound of the
 distance, the instrument's own points left out (the dense cloud sees the instrument too when it is
-over the constraint), and which constraint points may give a level at all (only those of the
-newest constraint message, when that one is valid).
+over the constraint), and which constraint points may give a level at all (by the stamps and
+validity of the constraint messages, not by arrival order).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ LEVEL_NAMES = {UNKNOWN: "UNKNOWN", OK: "OK", WARN: "WARN", STOP: "STOP"}
 #: ~distance_error). Chosen on simulator exp2 (400 frames, seed 3) replayed as
 #: test/rostest/tool_distance_replay.test plays it (0.3x), judged against the scene's true tip-to-AC
 #: distance (docs/performance.md, "Tool distance"): away from the tissue measured - true was at most
-#: 3.6 mm (median 0.2-0.7 mm); at the touch the tissue under the jaws is hidden and its points within
+#: 3.6 mm (median 0.6 mm); at the touch the tissue under the jaws is hidden and its points within
 #: ~instrument_radius are left out as the instrument's, so 0.1-5 mm true measured 4.5-8.4 mm: 2.35 mm
 #: over the STOP threshold. 3 mm was the least error with no false-safe level; 4 mm keeps 1 mm over it.
 DISTANCE_ERROR = 0.004
@@ -55,52 +55,72 @@ def level_for(distance: float, warn: float, stop: float, error: float = 0.0) -> 
     return STOP if bound <= stop else WARN if bound <= warn else OK
 
 
-class NewestConstraint:
-    """The newest ActiveConstraint seen, by stamp (ns), not by arrival: a message stamped before it
-    (late, or from a second publisher) does not replace it; one with the same stamp does (the
-    tracker's watchdog may mark the very frame lost)."""
+class ConstraintHistory:
+    """What the ActiveConstraint messages said, keyed by stamp (ns), not by arrival order: the
+    newest one, the newest stamp that was not valid (lost, reinit, waiting) and the newest that
+    defined a new AC (phase "init"), and which recent stamps were valid. A message that comes late
+    still counts for its own stamp: a late "lost" bars every point of its frame and before."""
+
+    RECENT = 64  # valid stamps remembered: ~2.5 s of frames at 25 Hz, more than ~max_age
 
     def __init__(self):
-        self.stamp: Optional[int] = None
-        self.valid = False
+        self.reset()
 
-    def seen(self, stamp: int, valid: bool) -> bool:
-        """Takes one message; True when it is now the newest."""
+    def seen(self, stamp: int, valid: bool, new_definition: bool = False) -> bool:
+        """Takes one message; True when it is now the newest (same stamp: the later word counts)."""
+        if not valid:
+            self.invalid_at = max(self.invalid_at or stamp, stamp)
+            self.valid_stamps.discard(stamp)
+        else:
+            self.valid_stamps.add(stamp)
+            while len(self.valid_stamps) > self.RECENT:
+                self.valid_stamps.discard(min(self.valid_stamps))
+            if new_definition:
+                self.defined_at = max(self.defined_at or stamp, stamp)
         if self.stamp is not None and stamp < self.stamp:
             return False
         self.stamp, self.valid = stamp, bool(valid)
         return True
 
+    def barred(self, points_stamp: int) -> bool:
+        """Points of this stamp can never give a level: a constraint at or after them was not
+        valid, or a new AC was defined after them (they are of the old one)."""
+        return (self.invalid_at is not None and points_stamp <= self.invalid_at
+                or self.defined_at is not None and points_stamp < self.defined_at)
+
     def reset(self) -> None:
-        """Forgets it (ROS time went back: a new timeline's stamps are all older)."""
-        self.stamp, self.valid = None, False
+        """Forgets everything (ROS time went back: a new timeline's stamps are all older)."""
+        self.stamp: Optional[int] = None
+        self.valid = False
+        self.invalid_at: Optional[int] = None
+        self.defined_at: Optional[int] = None
+        self.valid_stamps = set()
 
 
-def points_verdict(points_stamp: Optional[int], newest: NewestConstraint, waited: float,
+def points_verdict(points_stamp: Optional[int], history: ConstraintHistory, waited: float,
                    patience: float):
     """(USE | WAIT | REFUSE, reason): may the constraint points stamped ``points_stamp`` (ns) give
-    a level? Only the points of the newest constraint message, and only when that one is valid:
-    points of an older frame that arrive late never stand for a newer (maybe lost) constraint.
-    While the points and the newest constraint are of different frames (the points of a new
-    constraint come a few tens of ms after it) the node WAITs (publishes nothing new) for at most
-    ``patience`` s since the later of the two arrived (``waited``), then REFUSEs (UNKNOWN)."""
+    a level? Only when the newest constraint is valid, the points' own constraint was valid, and
+    every constraint since them too, of the same AC (ConstraintHistory.barred, REFUSE at once):
+    points of an older frame that arrive late never stand for a newer lost or re-initializing
+    constraint, whatever the arrival order. (Points older than a newest valid constraint of the
+    same AC are used: the dense cloud lags the tracker by one to several frames on a loaded
+    machine; the caller's ~max_age limits their age.) Otherwise the node WAITs (publishes nothing new) for at most
+    ``patience`` s since the later of points and constraint arrived (``waited``: the points of a new
+    constraint come tens of ms after it), then REFUSEs (UNKNOWN)."""
     if points_stamp is None:
         return REFUSE, "no constraint points received yet"
-    if newest.stamp is None:
-        if waited < patience:
-            return WAIT, ""
-        return REFUSE, f"no constraint message for the constraint points, for {waited:.2f} s"
-    if not newest.valid:
+    if history.stamp is not None and not history.valid:
         return REFUSE, "the constraint is not valid (tracker lost or re-initializing)"
-    if points_stamp == newest.stamp:
+    if history.barred(points_stamp):  # at once: they can never become usable
+        return REFUSE, "no constraint points since the constraint was lost, re-initialized or redefined"
+    if history.stamp is not None and points_stamp in history.valid_stamps:
         return USE, ""
     if waited < patience:
         return WAIT, ""
-    if points_stamp < newest.stamp:
-        return REFUSE, (f"no constraint points for the newest constraint, for {waited:.2f} s "
-                        f"(the newest points are {(newest.stamp - points_stamp) * 1e-9:.3f} s older)")
-    return REFUSE, (f"no constraint message for the newest constraint points, for {waited:.2f} s "
-                    f"(they are {(points_stamp - newest.stamp) * 1e-9:.3f} s newer than the newest one)")
+    if history.stamp is None or points_stamp > history.stamp:
+        return REFUSE, f"no constraint message for the constraint points, for {waited:.2f} s"
+    return REFUSE, f"no valid constraint message of the constraint points' frame, for {waited:.2f} s"
 
 
 def outside_instrument(points: np.ndarray, tip: np.ndarray, shaft_dir: Optional[np.ndarray],

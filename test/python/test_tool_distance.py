@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from softtrack.tool_distance import (OK, REFUSE, STOP, UNKNOWN, USE, WAIT, WARN, ConstraintIndex,
-                                     NewestConstraint, assess, level_for, outside_instrument,
+                                     ConstraintHistory, assess, level_for, outside_instrument,
                                      points_verdict)
 
 
@@ -45,40 +45,47 @@ def test_the_level_is_that_of_the_lower_bound():
     assert a.level == STOP and a.distance == pytest.approx(0.007, abs=1e-4)  # the measured distance is kept
 
 
-def test_only_the_newest_constraint_by_stamp_counts():
-    newest = NewestConstraint()
-    assert newest.seen(200, False)
-    assert not newest.seen(100, True)  # an older frame's message, late: does not bring validity back
-    assert (newest.stamp, newest.valid) == (200, False)
-    assert newest.seen(200, True) and newest.valid  # the same frame again: the later word counts
-    assert newest.seen(200, False) and not newest.valid
-    newest.reset()  # ROS time went back
-    assert newest.seen(50, True) and (newest.stamp, newest.valid) == (50, True)
+def test_the_constraint_history_keys_on_stamps_not_arrival():
+    h = ConstraintHistory()
+    assert h.seen(100, True) and h.seen(200, True)
+    assert not h.seen(150, False)  # a late "lost" of an older frame: not the newest ...
+    assert (h.stamp, h.valid) == (200, True)
+    assert h.barred(150) and h.barred(120) and not h.barred(180)  # ... but it bars its frame and before
+    assert h.seen(200, False) and not h.valid  # the same frame again: the later word counts
+    assert h.barred(200)
+    assert h.seen(300, True, new_definition=True)
+    assert h.barred(250) and not h.barred(300)  # points of the AC before the new one
+    h.reset()  # ROS time went back
+    assert h.seen(50, True) and (h.stamp, h.valid) == (50, True) and not h.barred(50)
 
 
-def constraint(stamp, valid):
-    newest = NewestConstraint()
-    newest.seen(stamp, valid)
-    return newest
+def history(*messages):
+    h = ConstraintHistory()
+    for m in messages:
+        h.seen(*m)
+    return h
 
 
-@pytest.mark.parametrize("points, newest, waited, verdict, words", [
-    (200, constraint(200, True), 0.0, USE, ""),
-    (None, constraint(200, True), 5.0, REFUSE, "no constraint points received yet"),
-    # older valid points after a newer invalid constraint: never a level, at once
-    (100, constraint(200, False), 0.0, REFUSE, "not valid"),
-    (200, constraint(200, False), 0.0, REFUSE, "not valid"),
-    # older points of a newer valid constraint: its own points are on their way, then too late
-    (100, constraint(200, True), 0.01, WAIT, ""),
-    (100, constraint(200, True), 0.2, REFUSE, "no constraint points for the newest constraint"),
-    # points whose constraint message has not come
-    (300, constraint(200, True), 0.01, WAIT, ""),
-    (300, constraint(200, True), 0.2, REFUSE, "no constraint message"),
-    (300, NewestConstraint(), 0.01, WAIT, ""),
-    (300, NewestConstraint(), 0.2, REFUSE, "no constraint message"),
+@pytest.mark.parametrize("points, h, waited, verdict, words", [
+    (200, history((200, True)), 0.0, USE, ""),
+    (None, history((200, True)), 5.0, REFUSE, "no constraint points received yet"),
+    # older valid points after a newer invalid constraint: never a level, at once, whatever the order
+    (100, history((100, True), (200, False)), 0.0, REFUSE, "not valid"),
+    (100, history((100, True), (200, False), (300, True)), 0.0, REFUSE, "lost, re-initialized"),
+    (100, history((100, True), (300, True), (200, False)), 0.0, REFUSE, "lost, re-initialized"),
+    # ... or after a new AC was defined
+    (100, history((100, True), (200, True, True)), 0.0, REFUSE, "redefined"),
+    # older points of a valid frame, every constraint since valid: the dense cloud lags the tracker
+    (100, history((100, True), (200, True)), 0.0, USE, ""),
+    # points whose constraint message has not come: wait for it, then UNKNOWN
+    (300, history((200, True)), 0.01, WAIT, ""),
+    (300, history((200, True)), 0.2, REFUSE, "no constraint message"),
+    (300, ConstraintHistory(), 0.01, WAIT, ""),
+    (300, ConstraintHistory(), 0.2, REFUSE, "no constraint message"),
+    (150, history((100, True), (200, True)), 0.2, REFUSE, "no valid constraint message of the"),
 ])
-def test_which_points_may_give_a_level(points, newest, waited, verdict, words):
-    v, why = points_verdict(points, newest, waited, patience=0.1)
+def test_which_points_may_give_a_level(points, h, waited, verdict, words):
+    v, why = points_verdict(points, h, waited, patience=0.1)
     assert v == verdict and words in why
 
 

@@ -55,9 +55,9 @@ class ToolDistanceStaleTest(unittest.TestCase):
         t.transform.translation.z = 0.05  # 30 mm in front of the tissue
         t.transform.rotation.w = 1.0
         self.tf.sendTransform(t)
-        deadline = time.time() + 20.0
+        deadline = time.time() + 30.0  # the node's start-up on a loaded 2-core machine
         while time.time() < deadline and (self.constraint_pub.get_num_connections() == 0
-                                          or self.points_pub.get_num_connections() == 0):
+                                          or self.points_pub.get_num_connections() == 0 or not self.got):
             time.sleep(0.1)
 
     def now(self) -> rospy.Time:

@@ -8,10 +8,11 @@ until the first constraint points arrive (and again after ROS time went back), U
 reason for every tip at ``~rate`` (header.frame_id empty before the first points);
 ``/softtrack/tool_distance_markers`` (a line from each tip to its closest point, coloured by level).
 
-Only the points of the newest constraint message (by stamp, not by arrival), and only when that one
-is valid, give a level: points of an older frame that come late are dropped, and while the newest
-constraint's points are still on their way (tens of ms) nothing new is published, for at most the
-cloud watchdog's timeout, then UNKNOWN (softtrack.tool_distance.points_verdict). The level is that
+Constraint points give a level only when the newest constraint message is valid and so were the
+points' own and every one since (by stamp, not by arrival; softtrack.tool_distance.points_verdict):
+points of an older frame that come late after a lost, re-initializing or redefined constraint are
+dropped; while usable points are still on their way nothing new is published, for at most the
+cloud watchdog's timeout, then UNKNOWN. The level is that
 of a lower bound of the distance, the measured one minus ``~distance_error`` (m, default
 softtrack.tool_distance.DISTANCE_ERROR: why that value is there); ``distance`` is the measured one.
 
@@ -52,7 +53,7 @@ from softtrack.msg import ActiveConstraint, ToolDistance
 from softtrack.ros.periodic import start_heap_trim, start_memory_report, start_periodic
 from softtrack.ros.tracker_node import number_param, strip_frame_id
 from softtrack.tool_distance import (DISTANCE_ERROR, REFUSE, STOP, UNKNOWN, WAIT, WARN, Assessment,
-                                     ConstraintIndex, NewestConstraint, assess, points_verdict)
+                                     ConstraintHistory, ConstraintIndex, assess, points_verdict)
 
 COLORS = {UNKNOWN: (0.6, 0.6, 0.6), 1: (0.2, 0.9, 0.2), WARN: (1.0, 0.8, 0.0), STOP: (1.0, 0.1, 0.1)}
 
@@ -125,12 +126,12 @@ class ToolDistanceNode:
         self.index = None
         self.cloud_frame = ""
         self.cloud_stamp = rospy.Time(0)
-        self.newest = NewestConstraint()
+        self.history = ConstraintHistory()
         self.changed_wall = time.monotonic()  # when the newest constraint or points last arrived
-        self.late_points = 0  # constraint points dropped: older than the newest constraint
+        self.late_points = 0  # constraint points dropped: barred (ConstraintHistory) or older than the last
         self.used_points = 0
         rospy.on_shutdown(lambda: rospy.loginfo(
-            "tool distance: %d constraint point clouds taken, %d dropped as older than the newest constraint",
+            "tool distance: %d constraint point clouds taken, %d dropped (barred or older than the last)",
             self.used_points, self.late_points))
         self.last_pose = {}
         self.last_level = {}
@@ -149,10 +150,10 @@ class ToolDistanceNode:
         self.check_time_jump()  # a new timeline's first message must not be judged against the old's
         with self.lock:
             self.constraint_arrivals.arrived()
-            newest = self.newest.seen(msg.header.stamp.to_nsec(), msg.valid)
+            newest = self.history.seen(msg.header.stamp.to_nsec(), msg.valid, msg.phase == "init")
             if newest:
                 self.changed_wall = time.monotonic()
-        if newest and not msg.valid:  # lost: UNKNOWN from this very message on, not from the next cloud
+        if not msg.valid:  # lost: UNKNOWN from this very message on (a late one bars its frame's points)
             self.update(force=True)
 
     def on_cloud(self, msg):
@@ -165,13 +166,12 @@ class ToolDistanceNode:
         stamp = msg.header.stamp.to_nsec()
         with self.lock:
             self.cloud_arrivals.arrived()
-            late = self.newest.stamp is not None and stamp < self.newest.stamp or \
-                self.index is not None and stamp < self.cloud_stamp.to_nsec()
+            late = self.history.barred(stamp) or self.index is not None and stamp < self.cloud_stamp.to_nsec()
             if late:
                 self.late_points += 1
-        if late:  # their constraint is no longer the newest: they can only be wrong now
-            rospy.logdebug("tool distance: constraint points %.3f s older than the newest constraint dropped "
-                           "(%d so far)", ((self.newest.stamp or stamp) - stamp) * 1e-9, self.late_points)
+        if late:  # a constraint since them was lost or redefined, or newer points came first
+            rospy.logdebug("tool distance: constraint points dropped: a constraint since them was not valid "
+                           "or redefined the AC, or newer points came first (%d so far)", self.late_points)
             return
         t0 = time.perf_counter()
         index = ConstraintIndex(xyz, self.max_points)
@@ -197,7 +197,7 @@ class ToolDistanceNode:
             self.index = None
             self.dropped_reason = (f"ROS time went back by {(last - now).to_sec():.2f} s: waiting for new "
                                    "constraint points")
-            self.newest.reset()
+            self.history.reset()
             self.changed_wall = time.monotonic()
             self.cloud_stamp = rospy.Time(0)
             self.last_pose.clear()
@@ -237,10 +237,10 @@ class ToolDistanceNode:
         now = self.check_time_jump()
         with self.lock:
             index, frame, stamp = self.index, self.cloud_frame, self.cloud_stamp
-            verdict, why = points_verdict(stamp.to_nsec() if index is not None else None, self.newest,
+            verdict, why = points_verdict(stamp.to_nsec() if index is not None else None, self.history,
                                           time.monotonic() - self.changed_wall, self.cloud_arrivals.timeout())
             stale = self.stale_reason(stamp, now) if index is not None else self.dropped_reason
-        if verdict == WAIT:  # the newest constraint's points are on their way: the last message stands
+        if verdict == WAIT:  # usable points are on their way: the last message stands
             return
         markers = MarkerArray()
         for k, tool in enumerate(self.tools):
