@@ -126,6 +126,14 @@ class TrackerConfig:
     #: the regions grown by this share of the frame's diagonal: rims, blurred edges, shadows;
     #: tools 0005-0020, whose masks are drawn with a band of tissue around each instrument
     instrument_margin: float = 0.055
+    #: a tracker LK still follows is occluded only on the instruments grown by this share of the
+    #: frame's diagonal (one lost near the wider margin is occluded too), and the AC's
+    #: occluded_fraction is measured on them. On the 42 % irrigator test (davinci_stereo/clip,
+    #: test_instruments) 0.0275 let trackers on the irrigator's transparent tip drag the AC (J 0.83
+    #: against the clip without it), 0.04 kept J >= 0.96. On real1 (seed 0, one run each) the wide
+    #: margin here gave mean J while visible 0.49 and the AC claimed in 63 % of the in-view frames
+    #: with the instrument under half of it; 0.04: 0.76 and 90 %; no masking: 0.65 and 86 %
+    instrument_cover_margin: float = 0.04
     min_homography_points: int = 8
     #: trackers that leave the image are out of view, not lost: they do not count towards the
     #: failure fraction (thesis: they do, so an AC sliding out of view fails at 20 % outside)
@@ -393,9 +401,9 @@ class TrackerConfig:
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",
-                                                         "instrument_margin")):
-            raise ValueError("instrument_opening, instrument_min_area and instrument_margin must be "
-                             "in [0, 1)")
+                                                         "instrument_margin", "instrument_cover_margin")):
+            raise ValueError("instrument_opening, instrument_min_area, instrument_margin and "
+                             "instrument_cover_margin must be in [0, 1)")
         if self.max_refind_hops < 0:
             raise ValueError(f"max_refind_hops must be 0 (no bound) or more, not {self.max_refind_hops}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:

@@ -19,7 +19,7 @@ see: chrome reflecting the tissue, a transparent irrigator tip, a shaft blurred 
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -66,13 +66,16 @@ def grow(mask: np.ndarray, radius: float) -> np.ndarray:
     return cv2.compare(distance, float(radius), cv2.CMP_LE)
 
 
-def instrument_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
+def instrument_masks(color: np.ndarray, config: TrackerConfig) -> Tuple[np.ndarray, np.ndarray]:
     """255 where ``color`` (BGR at processing scale) shows an instrument, by the rule of this
-    module's docstring and ``config``'s ``instrument_*`` parameters (sizes as shares of the
-    frame, so the same at any resolution)."""
+    module's docstring and ``config``'s ``instrument_*`` parameters (sizes as shares of the frame,
+    so the same at any resolution), grown by ``instrument_cover_margin`` and by
+    ``instrument_margin``. The second is where no tracker may start; the first, narrower, is what
+    covers a tracker LK still follows (near an instrument's edge it is on tissue), and what the
+    AC's ``occluded_fraction`` is measured on."""
     h, w = color.shape[:2]
-    # the mask is coarse by design (grown by several px): made at most _WORK_WIDTH px wide and
-    # scaled back up, it costs a quarter at 640x360 and scores the same on the tools frames
+    # the masks are coarse by design (grown by several px): made at most _WORK_WIDTH px wide and
+    # scaled back up, they cost a quarter at 640x360 and score the same on the tools frames
     f = min(1.0, _WORK_WIDTH / w)
     small = cv2.resize(color, (max(1, round(w * f)), max(1, round(h * f))),
                        interpolation=cv2.INTER_AREA) if f < 1.0 else color
@@ -81,10 +84,17 @@ def instrument_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
     core = neutral_pixels(small, config.instrument_max_redness)
     core = drop_small_regions(core, int(round(config.instrument_opening * diagonal)),
                               config.instrument_min_area * sw * sh)
-    mask = grow(core, config.instrument_margin * diagonal)
+    masks = [grow(core, margin * diagonal) for margin in (config.instrument_cover_margin,
+                                                            config.instrument_margin)]
     if f < 1.0:
-        mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
-    return mask
+        masks = [cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST) for m in masks]
+    return masks[0], masks[1]
+
+
+def instrument_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
+    """255 where ``color`` shows an instrument or its margin (``instrument_masks``' wider mask):
+    where no tracker may start, and what tools/bench_instrument_mask.py scores."""
+    return instrument_masks(color, config)[1]
 
 
 def tissue_mask(color: np.ndarray, config: TrackerConfig,

@@ -35,8 +35,8 @@ import numpy as np
 from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector, shi_tomasi_corners
-from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, off_instruments,
-                                  on_mask, tissue_mask)
+from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, instrument_masks,
+                                  off_instruments, on_mask, tissue_mask)
 from softtrack.model_buffer import ModelBuffer, Template, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.priority import lower_current_thread
@@ -156,8 +156,9 @@ class Tracker:
         self._worker: Optional[_Worker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
-        #: (frame, its instrument mask) of the last two frames asked for (_instruments)
-        self._instrument_masks: Deque[Tuple[Processed, np.ndarray]] = collections.deque(maxlen=2)
+        #: (frame, its instrument masks) of the last two frames asked for (_instruments)
+        self._instrument_masks: Deque[Tuple[Processed, Tuple[np.ndarray, np.ndarray]]] = \
+            collections.deque(maxlen=2)
         #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
         #: scene-motion check compares with, from before an occluder reached the AC
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
@@ -406,22 +407,23 @@ class Tracker:
         self.scene_recoveries += 1
         return True
 
-    def _instruments(self, p: Processed) -> Optional[np.ndarray]:
-        """The instrument mask of ``p`` (softtrack.instruments), made once per frame; None when
-        instrument_masking is off."""
+    def _instruments(self, p: Processed, covering: bool = False) -> Optional[np.ndarray]:
+        """The instrument mask of ``p`` (softtrack.instruments.instrument_masks: with the margin no
+        tracker starts in, or the narrower one that covers trackers), made once per frame; None
+        when instrument_masking is off."""
         if not self.config.instrument_masking:
             return None
-        for frame, mask in self._instrument_masks:
+        for frame, masks in self._instrument_masks:
             if frame is p:
-                return mask
-        mask = instrument_mask(p.color, self.config)
-        self._instrument_masks.append((p, mask))
-        return mask
+                return masks[0 if covering else 1]
+        masks = instrument_masks(p.color, self.config)
+        self._instrument_masks.append((p, masks))
+        return masks[0 if covering else 1]
 
     def _occluded_fraction(self, tr: _Track) -> Optional[float]:
         """The share of ``tr``'s AC the instruments cover in the current frame (``self._prev`` once
         a frame is done); None when instrument_masking is off."""
-        mask = self._instruments(self._prev) if self._prev is not None else None
+        mask = self._instruments(self._prev, covering=True) if self._prev is not None else None
         return None if mask is None else covered_fraction(mask, tr.polygon)
 
     def _drawn_area(self) -> float:
@@ -475,7 +477,8 @@ class Tracker:
         if instruments is not None:
             # lost near an instrument now or in the frame before: LK lost it to the instrument
             near = cv2.bitwise_or(instruments, self._instruments(self._prev))
-            covered = covered_trackers(instruments, near, tr.points, nxt, alive, cfg.lk_window)
+            covered = covered_trackers(self._instruments(p, covering=True), near, tr.points, nxt, alive,
+                                       cfg.lk_window)
             if covered.any():  # occluded, not lost: kept aside by their reference positions
                 tr.hidden_ref = np.vstack([tr.hidden_ref, tr.ref_points[covered]])
                 seen = ~covered
