@@ -120,6 +120,10 @@ if(CATKIN_ENABLE_TESTING)
   catkin_install_python(PROGRAMS test/rostest/tracker_node_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/tracker_node.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
+  # Tracker node, both modes: no valid constraint on frames that show nothing (softtrack.visibility).
+  catkin_install_python(PROGRAMS test/rostest/visibility_dark_test.py
+                        DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
+  add_rostest(test/rostest/visibility_dark.test DEPENDENCIES ${PROJECT_NAME}_generate_messages)
   # Replay of a simulator bag through dvrk.launch. The bag is made by the build, once.
   set(SOFTTRACK_TEST_SCENE ${CMAKE_CURRENT_BINARY_DIR}/test_scene_exp2)
   add_custom_command(OUTPUT ${SOFTTRACK_TEST_SCENE}/scene.bag
