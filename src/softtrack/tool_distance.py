@@ -20,12 +20,13 @@ LEVEL_NAMES = {UNKNOWN: "UNKNOWN", OK: "OK", WARN: "WARN", STOP: "STOP"}
 
 #: m, how much the measured distance can exceed the true one where that decides a level: the level
 #: is that of the lower bound ``distance - DISTANCE_ERROR`` (the tool-distance node's
-#: ~distance_error). Chosen on simulator exp2 (400 frames, seed 3) replayed as
-#: test/rostest/tool_distance_replay.test plays it (0.3x), judged against the scene's true tip-to-AC
-#: distance (docs/performance.md, "Tool distance"): away from the tissue measured - true was at most
-#: 3.6 mm (median 0.6 mm); at the touch the tissue under the jaws is hidden and its points within
-#: ~instrument_radius are left out as the instrument's, so 0.1-5 mm true measured 4.5-8.4 mm: 2.35 mm
-#: over the STOP threshold. 3 mm was the least error with no false-safe level; 4 mm keeps 1 mm over it.
+#: ~distance_error). Chosen on five replays of simulator exp2 (400 frames, seed 3) played as
+#: test/rostest/tool_distance_replay.test plays it (0.3x), every tip message judged against the
+#: scene's true tip-to-AC distance (docs/performance.md, "Against the simulator's truth"): at the
+#: touch the jaws hide the tissue and its points within ~instrument_radius are left out as the
+#: instrument's, so a true 0.1-5 mm measured up to 8.35 mm with the previous node's points up to
+#: 0.5 s old (the grasp lifts the tissue), up to 6.0 mm in this node's four runs. 3 mm was the least
+#: error with no false-safe level in any run; 4 mm keeps 1 mm over it.
 DISTANCE_ERROR = 0.004
 
 #: what the node does with the constraint points it has (points_verdict)
