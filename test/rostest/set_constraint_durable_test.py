@@ -11,6 +11,7 @@ just answered, never the one before it: a controller would otherwise get the old
 The answer times and how many frames were answered while a call was running are printed."""
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -80,7 +81,10 @@ class SetConstraintDurableTest(unittest.TestCase):
         rospy.Subscriber("/softtrack/constraint", ActiveConstraint, self.on_constraint, queue_size=100)
         self.camera = StillCamera(frames)
         self.addCleanup(self.camera.stop.set)
-        self.state_file = os.path.join(rospy.get_param("/softtrack/state_dir"), "softtrack.json")
+        state_dir = rospy.get_param("/softtrack/state_dir")
+        self.assertTrue(state_dir.startswith("/tmp/"), state_dir)
+        self.addCleanup(shutil.rmtree, state_dir, True)
+        self.state_file = os.path.join(state_dir, "softtrack.json")
 
     def on_constraint(self, msg):
         with self.lock:
