@@ -31,8 +31,9 @@ $(VENV)/.installed: requirements.txt setup.py
 # fetched (pinned, sha256-checked) into ~/.cache/softtrack/data; SOFTTRACK_DATA_MIRROR names a mirror.
 # In `make setup` a failed fetch (offline) is one warning line and the rest of the setup goes on,
 # since robot workstations are often offline; `make test` then stops with the same line.
+# FOOTAGE_ARGS e.g. "--cache DIR" (test_readme_commands.py: another registry, shared copy and cache).
 footage: venv
-	$(PY) -m softtrack.footage fetch
+	$(PY) -m softtrack.footage fetch $(FOOTAGE_ARGS)
 
 setup-footage: venv
 	$(PY) -m softtrack.footage fetch --setup
@@ -87,12 +88,15 @@ bench-cloud:
 
 # The main job: a simulator bag (exp5, made once) through dvrk.launch with rviz (on Xvfb when
 # there is no display); leaves the scored constraint topic, an overlay video and a screenshot in demo/.
+# DEMO_ARGS e.g. "--scene /tmp/s --frames 40 --out /tmp/d": a short scene (test_readme_commands.py).
 demo: workspace
-	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay demo --out $(ROOT)/demo
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay demo --out $(ROOT)/demo $(DEMO_ARGS)
 
 # End-to-end latency (image arrival -> ActiveConstraint) for the exp5 bag played at 25 Hz.
+# BENCH_PIPELINE_ARGS e.g. "--scene /tmp/s --frames 40 --out /tmp/b": a short scene (test_readme_commands.py).
 bench-pipeline: workspace
-	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay bench --scene $(ROOT)/demo/exp5
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay bench --scene $(ROOT)/demo/exp5 \
+	  $(BENCH_PIPELINE_ARGS)
 
 bench-distance:
 	$(PY) tools/bench_tool_distance.py
