@@ -71,13 +71,15 @@ def usable_blocks(color: np.ndarray, config: TrackerConfig) -> tuple:
     means = cv2.resize(color[:rows * b:2, :cols * b], (cols, rows), interpolation=cv2.INTER_AREA)
     lum = cv2.cvtColor(means, cv2.COLOR_BGR2GRAY)
     dark = lum < config.visibility_dark
+    # cv2's per-pixel min and max of the channels: numpy's along the channel axis took 80 us each
+    blue, green, red = cv2.split(means)
+    darkest = cv2.min(cv2.min(blue, green), red)
+    brightest = cv2.max(cv2.max(blue, green), red).astype(np.float32)
     # all three channels clipped: white. One clipped channel (yellow fat under strong light) still
     # has texture in the others (simulator exp5 at exposure 1.35)
-    darkest = means.min(axis=2)
     saturated = darkest >= config.visibility_saturated
     # tissue has colour; smoke, a white-out, grey and white instruments have next to none. Judged on
     # the block's mean colour, HSV's saturation (max - min) / max
-    brightest = means.max(axis=2).astype(np.float32)
     colourless = brightest - darkest < config.visibility_min_saturation * np.maximum(brightest, 1.0)
     # detail: the block means less their 5x5 neighbourhood's mean. Smoke's own drift is smooth over
     # tens of pixels and cancels out; a haze of 95 % varying by 8 % spanned 6 grey levels over 3x3
