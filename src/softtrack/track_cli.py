@@ -34,9 +34,19 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+#: a polygon file larger than this is refused before it is parsed: the most vertices a polygon may
+#: have (geometry.validate_polygon, 1000) take ~40 kB of JSON, and parsing a 15 MB file of a million
+#: vertices took 2.4 s before its count could be refused
+MAX_POLYGON_FILE_BYTES = 1 << 20
+
+
 def read_polygon_file(path: str):
     """The "polygon" list of a POLY.json file; UserError naming the problem otherwise."""
     try:
+        size = Path(path).stat().st_size
+        if size > MAX_POLYGON_FILE_BYTES:
+            raise UserError(f"polygon file {path} is {size} bytes; a polygon file is at most "
+                            f"{MAX_POLYGON_FILE_BYTES} bytes (1000 vertices fit in ~40 kB)")
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise UserError(f"polygon file not found: {path}") from None

@@ -155,3 +155,12 @@ def test_host_reference_is_a_positive_time_and_leaves_opencv_threads_alone():
     assert "host reference 1.50 ms" in host_line(1.5)
     with pytest.raises(ValueError, match="repeats"):
         host_reference_ms(repeats=0)
+
+
+def test_a_huge_polygon_file_is_refused_by_its_size_before_it_is_parsed(clip, tmp_path):
+    # a million vertices (15 MB): parsing it took 2.4 s before its vertex count could be refused
+    d, _ = clip
+    p = tmp_path / "huge.json"
+    p.write_text(json.dumps({"polygon": [[100 + i % 7, 100 + i % 5] for i in range(1_000_000)]}))
+    proc = run_cli("track", d / "frames", "--polygon", p, "--output", tmp_path / "o.jsonl", "--quiet")
+    assert_one_line_error(proc, "huge.json", "bytes")
