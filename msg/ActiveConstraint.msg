@@ -7,7 +7,10 @@ Header header
 geometry_msgs/Point32[] polygon
 
 # "init", "tracking", "reinit" (re-initialization running), "waiting" (no AC defined yet),
-# "lost" (input stopped or stale: published by the watchdog).
+# "dropped" (an image the tracker had no time for: answered, never valid),
+# "lost" (input stopped or stale: published by the watchdog, stamped with the tracker's ROS time
+# rather than an image's, so it may be older than the last image's stamp: it ends every constraint
+# before it whatever its stamp).
 string phase
 
 # True only when a fresh AC is claimed for this very image. A controller must treat anything

@@ -67,8 +67,15 @@ class ConstraintHistory:
     def __init__(self):
         self.reset()
 
-    def seen(self, stamp: int, valid: bool, new_definition: bool = False) -> bool:
-        """Takes one message; True when it is now the newest (same stamp: the later word counts)."""
+    def seen(self, stamp: int, valid: bool, new_definition: bool = False, lost: bool = False) -> bool:
+        """Takes one message; True when it is now the newest (same stamp: the later word counts).
+
+        ``lost``: the tracker's watchdog's message (phase "lost": no image came). It is about now,
+        not about an image: its stamp is the tracker's clock reading, which can be older than the
+        newest image's stamp (a paused bag holds ROS time; a camera whose clock runs ahead of the
+        tracker's), so it bars everything seen up to it and stands as the newest."""
+        if lost and self.stamp is not None:
+            stamp = max(stamp, self.stamp)
         if not valid:
             self.invalid_at = max(self.invalid_at or stamp, stamp)
             self.valid_stamps.discard(stamp)

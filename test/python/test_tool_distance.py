@@ -59,6 +59,21 @@ def test_the_constraint_history_keys_on_stamps_not_arrival():
     assert h.seen(50, True) and (h.stamp, h.valid) == (50, True) and not h.barred(50)
 
 
+def test_a_lost_constraint_stamped_before_the_newest_one_still_ends_it():
+    # The watchdog's "lost" carries the tracker's clock, not an image's stamp: with a paused bag
+    # (ROS time held) or a camera clock ahead of the tracker's, it is older than the newest valid
+    # constraint. It must bar that constraint's points all the same: before, the newest stayed
+    # valid, its points gave OK after "lost" until the cloud's own watchdog fired.
+    h = history((100, True), (200, True))
+    h.seen(150, False, lost=True)
+    assert (h.stamp, h.valid) == (200, False) and h.barred(200)
+    assert points_verdict(200, h, 0.0, patience=0.1)[0] == REFUSE
+    assert h.seen(250, True) and points_verdict(250, h, 0.0, patience=0.1)[0] == USE  # the next image
+    # an invalid message of an image (reinit, dropped) keeps its own stamp
+    h = history((100, True), (200, True), (150, False))
+    assert (h.stamp, h.valid) == (200, True)
+
+
 def history(*messages):
     h = ConstraintHistory()
     for m in messages:

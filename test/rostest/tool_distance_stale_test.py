@@ -8,7 +8,10 @@ The test is the tracker, the constraint cloud, tf and the clock: a tissue plane 
   loaded constraint cloud delivers them): UNKNOWN, and never OK/WARN/STOP again from them;
 - a newer valid constraint, then the older frame's points, late: no level from those points, a
   level again once the newest constraint's own points come;
-- ROS time goes back 10 s (a bag loop): the new timeline's constraint and points give a level again.
+- ROS time goes back 10 s (a bag loop): the new timeline's constraint and points give a level again;
+- the tracker's watchdog says "lost" with a stamp older than the newest constraint (its clock, not an
+  image's: a paused bag holds ROS time, a camera's clock may run ahead of the tracker's), and the
+  points of the newest valid frame come after it: never a level from them.
 """
 import threading
 import time
@@ -74,10 +77,10 @@ class ToolDistanceStaleTest(unittest.TestCase):
         with self.lock:
             self.got.append((time.monotonic(), msg))
 
-    def constraint(self, stamp, valid):
+    def constraint(self, stamp, valid, phase=None):
         m = ActiveConstraint()
         m.header = Header(stamp=stamp, frame_id=FRAME)
-        m.valid, m.phase = valid, "tracking" if valid else "lost"
+        m.valid, m.phase = valid, phase or ("tracking" if valid else "lost")
         self.constraint_pub.publish(m)
         return time.monotonic()
 
@@ -136,6 +139,28 @@ class ToolDistanceStaleTest(unittest.TestCase):
         time.sleep(0.05)
         self.points(t4)
         self.wait_for(w, OK, t4)
+
+        # one node and one clock for every case: a second test method's set-up would restart the
+        # clock (time going back) under the node
+        self.lost_stamped_before_the_newest_constraint_ends_it()
+
+    def lost_stamped_before_the_newest_constraint_ends_it(self):
+        # 25 Hz of valid frames, each with its points: the node learns their periods and says OK
+        stamps = []
+        for _ in range(25):
+            stamps.append(self.now())
+            w = self.constraint(stamps[-1], True)
+            self.points(stamps[-1])
+            time.sleep(0.04)
+        self.wait_for(w, OK, stamps[-1])
+        # the watchdog's "lost", stamped 0.1 s before the newest frame; then the newest valid
+        # frame's points, late (the dense cloud lags the tracker)
+        self.constraint(stamps[-1] - rospy.Duration(0.1), False, "lost")
+        time.sleep(0.03)
+        w = self.points(stamps[-1])
+        time.sleep(SETTLE_S)
+        levels = [(m.level_name, m.constraint_stamp.to_sec()) for m in self.since(w) if m.level != UNKNOWN]
+        self.assertEqual(levels, [], "a level after the watchdog's lost, from the points of a frame before it")
 
 
 if __name__ == "__main__":

@@ -150,7 +150,8 @@ class ToolDistanceNode:
         self.check_time_jump()  # a new timeline's first message must not be judged against the old's
         with self.lock:
             self.constraint_arrivals.arrived()
-            newest = self.history.seen(msg.header.stamp.to_nsec(), msg.valid, msg.phase == "init")
+            newest = self.history.seen(msg.header.stamp.to_nsec(), msg.valid, msg.phase == "init",
+                                       lost=msg.phase == "lost")
             if newest:
                 self.changed_wall = time.monotonic()
         if not msg.valid:  # lost: UNKNOWN from this very message on (a late one bars its frame's points)
