@@ -67,13 +67,21 @@ class ConstraintHistory:
     def __init__(self):
         self.reset()
 
-    def seen(self, stamp: int, valid: bool, new_definition: bool = False, lost: bool = False) -> bool:
+    def seen(self, stamp: int, valid: bool, new_definition: bool = False, lost: bool = False,
+             dropped: bool = False) -> bool:
         """Takes one message; True when it is now the newest (same stamp: the later word counts).
 
         ``lost``: the tracker's watchdog's message (phase "lost": no image came). It is about now,
         not about an image: its stamp is the tracker's clock reading, which can be older than the
         newest image's stamp (a paused bag holds ROS time; a camera whose clock runs ahead of the
-        tracker's), so it bars everything seen up to it and stands as the newest."""
+        tracker's), so it bars everything seen up to it and stands as the newest.
+
+        ``dropped``: an image the tracker had no time for (phase "dropped"). It says nothing of the
+        AC (the frames before and after it say that), so it changes nothing here: barring the points
+        before it would leave every tip UNKNOWN after each dropped frame until points of a newer
+        frame came, which the dense cloud delivers 1-7 frames late on a loaded machine."""
+        if dropped:
+            return False
         if lost and self.stamp is not None:
             stamp = max(stamp, self.stamp)
         if not valid:

@@ -69,9 +69,19 @@ def test_a_lost_constraint_stamped_before_the_newest_one_still_ends_it():
     assert (h.stamp, h.valid) == (200, False) and h.barred(200)
     assert points_verdict(200, h, 0.0, patience=0.1)[0] == REFUSE
     assert h.seen(250, True) and points_verdict(250, h, 0.0, patience=0.1)[0] == USE  # the next image
-    # an invalid message of an image (reinit, dropped) keeps its own stamp
+    # an invalid message of an image (reinit) keeps its own stamp
     h = history((100, True), (200, True), (150, False))
     assert (h.stamp, h.valid) == (200, True)
+
+
+def test_a_dropped_frame_says_nothing_of_the_constraint():
+    # an image the tracker had no time for, between two valid ones of the same AC: the older
+    # frame's points (the dense cloud lags) still give a level; a reinit in its place would bar them
+    h = history((100, True), (200, True))
+    assert not h.seen(300, False, dropped=True)
+    assert points_verdict(100, h, 0.0, patience=0.1)[0] == USE
+    h.seen(300, False)
+    assert points_verdict(100, h, 0.0, patience=0.1)[0] == REFUSE
 
 
 def history(*messages):

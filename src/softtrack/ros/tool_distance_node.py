@@ -151,10 +151,11 @@ class ToolDistanceNode:
         with self.lock:
             self.constraint_arrivals.arrived()
             newest = self.history.seen(msg.header.stamp.to_nsec(), msg.valid, msg.phase == "init",
-                                       lost=msg.phase == "lost")
+                                       lost=msg.phase == "lost", dropped=msg.phase == "dropped")
             if newest:
                 self.changed_wall = time.monotonic()
-        if not msg.valid:  # lost: UNKNOWN from this very message on (a late one bars its frame's points)
+        # an invalid answer ends the level at once (a late one bars its frame's points); a dropped frame says nothing
+        if not msg.valid and msg.phase != "dropped":
             self.update(force=True)
 
     def on_cloud(self, msg):
