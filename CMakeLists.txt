@@ -191,7 +191,7 @@ if(CATKIN_ENABLE_TESTING)
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})
   add_rostest(test/rostest/time_jump.test ARGS scene:=${SOFTTRACK_TEST_SCENE}
               DEPENDENCIES softtrack_nodelets softtrack_test_bag)
-  # Overload and the short soak of the whole pipeline, driven by softtrack.ros.soak (`make soak`
+  # Overload and the short soak of the whole pipeline, driven by softtrack.drivers.soak (`make soak`
   # is the hour-long one).
   catkin_install_python(PROGRAMS test/rostest/overload_test.py
                         DESTINATION ${CATKIN_PACKAGE_BIN_DESTINATION})

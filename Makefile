@@ -90,12 +90,12 @@ bench-cloud:
 # there is no display); leaves the scored constraint topic, an overlay video and a screenshot in demo/.
 # DEMO_ARGS e.g. "--scene /tmp/s --frames 40 --out /tmp/d": a short scene (test_readme_commands.py).
 demo: workspace
-	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay demo --out $(ROOT)/demo $(DEMO_ARGS)
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.drivers.replay demo --out $(ROOT)/demo $(DEMO_ARGS)
 
 # End-to-end latency (image arrival -> ActiveConstraint) for the exp5 bag played at 25 Hz.
 # BENCH_PIPELINE_ARGS e.g. "--scene /tmp/s --frames 40 --out /tmp/b": a short scene (test_readme_commands.py).
 bench-pipeline: workspace
-	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.replay bench --scene $(ROOT)/demo/exp5 \
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.drivers.replay bench --scene $(ROOT)/demo/exp5 \
 	  $(BENCH_PIPELINE_ARGS)
 
 bench-distance:
@@ -106,5 +106,5 @@ bench-distance:
 # fails when a soak criterion does (see docs/soak.md). SOAK_ARGS e.g. "--video-minutes 10".
 .PHONY: soak
 soak: workspace
-	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.ros.soak --faults \
+	cd $(WS) && $(ROSENV) && cd $(ROOT) && $(PY) -m softtrack.drivers.soak --faults \
 	  --json $(ROOT)/build/soak/soak.json $(SOAK_ARGS)

@@ -1,7 +1,7 @@
-"""softtrack.ros.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
+"""softtrack.drivers.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
 from types import SimpleNamespace
 
-from softtrack.ros.replay import latency_rows, read_into_page_cache, right_camera_lag_ms
+from softtrack.drivers.replay import latency_rows, read_into_page_cache, right_camera_lag_ms
 
 
 def test_rows_in_arrival_order_with_the_frames_never_answered():

@@ -14,8 +14,8 @@ def without_workspace():
     return env
 
 
-@pytest.mark.parametrize("argv", [["softtrack.ros.replay", "bench"], ["softtrack.ros.replay", "demo"],
-                                  ["softtrack.ros.soak", "--video-minutes", "0.1"]])
+@pytest.mark.parametrize("argv", [["softtrack.drivers.replay", "bench"], ["softtrack.drivers.replay", "demo"],
+                                  ["softtrack.drivers.soak", "--video-minutes", "0.1"]])
 def test_driver_without_the_workspace_says_so_in_one_line(argv):
     r = subprocess.run([sys.executable, "-m", *argv], env=without_workspace(), capture_output=True,
                        text=True, timeout=120)

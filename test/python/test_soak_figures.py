@@ -1,4 +1,4 @@
-"""The soak's figures of constraint quality (softtrack.ros.soak.ac_quality, no ROS needed): what
+"""The soak's figures of constraint quality (softtrack.drivers.soak.ac_quality, no ROS needed): what
 tells a drifting or wrong constraint over an hour from a good one."""
 
 import math
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from softtrack.evaluation.records import GtFrame
-from softtrack.ros.soak import ac_quality, resolve_warmup
-from softtrack.ros.soak import main as soak_main
+from softtrack.drivers.soak import ac_quality, resolve_warmup
+from softtrack.drivers.soak import main as soak_main
 
 SQUARE = np.array([[100, 100], [300, 100], [300, 300], [100, 300]], np.float32)  # 40 000 px
 SIZE = (1280, 720)
@@ -60,7 +60,7 @@ def test_no_claims_and_no_truth():
 
 
 def healthy_summary(jaccard_first=0.9, jaccard_last=0.9):
-    """The figures of a soak that met every criterion (as softtrack.ros.soak.Soak.summary gives them)."""
+    """The figures of a soak that met every criterion (as softtrack.drivers.soak.Soak.summary gives them)."""
     def window(j):
         return {"video_min": [5.0, 15.0], "frames": 15000, "answered": 10000, "valid": 7000,
                 "latency_p50_ms": 30.0, "latency_p99_ms": 130.0, "latency_max_ms": 250.0,
@@ -77,7 +77,7 @@ def healthy_summary(jaccard_first=0.9, jaccard_last=0.9):
 
 
 def test_judge_fails_a_run_whose_valid_constraints_are_wrong():
-    from softtrack.ros.soak import judge, parser
+    from softtrack.drivers.soak import judge, parser
 
     args = parser().parse_args([])
     assert judge(healthy_summary(), args) == []
@@ -97,7 +97,7 @@ def test_an_unwritable_output_is_refused_before_the_run(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     for option in ("--answers", "--json"):
-        r = subprocess.run([sys.executable, "-m", "softtrack.ros.soak", option, str(blocker / "out.jsonl")],
+        r = subprocess.run([sys.executable, "-m", "softtrack.drivers.soak", option, str(blocker / "out.jsonl")],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip().startswith("softtrack soak: cannot write") and "Traceback" not in r.stderr
@@ -111,7 +111,7 @@ def test_a_right_offset_beyond_one_period_is_refused_before_the_run():
     import sys
 
     for extra in (["--rate", "125", "--right-offset-ms", "9"], ["--rate", "0"], ["--right-offset-ms", "-1"]):
-        r = subprocess.run([sys.executable, "-m", "softtrack.ros.soak", *extra],
+        r = subprocess.run([sys.executable, "-m", "softtrack.drivers.soak", *extra],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip().startswith("softtrack soak: --rate must be") and "Traceback" not in r.stderr
@@ -122,7 +122,7 @@ def test_constraints_lost_on_the_way_to_the_driver_close_the_trackers_books():
     """CI, 13 Dec 2026, 125 Hz: the tracker node processed 3377 frames and 3370 constraints came
     back, none bad: 7 were lost between its publisher and the busy driver. Counted as header.seq
     gaps they close the books; uncounted, the run fails."""
-    from softtrack.ros.soak import judge, parser, tracker_books_difference
+    from softtrack.drivers.soak import judge, parser, tracker_books_difference
 
     args = parser().parse_args(["--max-unaccounted", "2", "--max-unaccounted-pct", "0"])
     s = healthy_summary()

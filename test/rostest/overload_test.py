@@ -1,11 +1,11 @@
 #!/usr/bin/python3
 # (Run through the devel-space relay that catkin_install_python writes, i.e. with the venv's python.)
 """rostest: the whole pipeline (dvrk.launch, included by overload.test and soak_short.test) under input
-at more than twice the rate it answers at, driven by softtrack.ros.soak: a simulator scene's stereo
+at more than twice the rate it answers at, driven by softtrack.drivers.soak: a simulator scene's stereo
 frames published ping-pong at the test's rate (125 Hz in overload.test, 50 Hz in soak_short.test;
 1280x720) with fresh stamps, camera_infos and the tool tip's tf.
 
-Asserts the soak's criteria (softtrack.ros.soak.judge) with the bounds given as the test's private
+Asserts the soak's criteria (softtrack.drivers.soak.judge) with the bounds given as the test's private
 parameters, and that the overload was real and handled: fewer constraints than inputs, the frames
 not processed counted as dropped by the tracker node (newest wins) and the dense cloud ("busy"),
 every constraint for a newer frame than the previous one, and the last frame answered."""
@@ -14,7 +14,7 @@ import unittest
 import rospy
 import rostest
 
-from softtrack.ros import soak
+from softtrack.drivers import soak
 
 #: test parameter -> soak option; their values are in the .test files, with the reasons
 OPTIONS = ("rate", "right_offset_ms", "video_minutes", "warmup_minutes", "fault_every", "memory_window_s", "max_memory_growth",

@@ -1,7 +1,7 @@
 """Overload and soak of the whole ROS pipeline (dvrk.launch): `make soak`, the overload and short-soak
 rostests.
 
-    python -m softtrack.ros.soak [--scene DIR] [--rate 50] [--video-minutes 60] [--faults]
+    python -m softtrack.drivers.soak [--scene DIR] [--rate 50] [--video-minutes 60] [--faults]
                                  [--json OUT.json] [launch_args ...]
 
 Run inside the catkin workspace's environment (`source build/catkin_ws/devel/setup.bash`).  It
@@ -45,7 +45,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from softtrack.ros.graph import node_pids, proc_rss_mb, workspace_problem
-from softtrack.ros.replay import REPO, Processes, ensure_scene, free_port
+from softtrack.drivers.replay import REPO, Processes, ensure_scene, free_port
 
 VIDEO_HZ = 25.0
 #: video minutes of a run left out before its first window (memory, latency): the nodes fill their

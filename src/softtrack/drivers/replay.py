@@ -1,8 +1,8 @@
 """Replays a simulator bag through ``dvrk.launch`` and records what a user sees: `make demo` and the
 end-to-end latency benchmark.
 
-    python -m softtrack.ros.replay demo  [--scene DIR] [--out demo] [--rate R]
-    python -m softtrack.ros.replay bench [--scene DIR] [--rate 1.0]
+    python -m softtrack.drivers.replay demo  [--scene DIR] [--out demo] [--rate R]
+    python -m softtrack.drivers.replay bench [--scene DIR] [--rate 1.0]
 
 Run inside the catkin workspace's environment (`source build/catkin_ws/devel/setup.bash`); the
 Makefile targets do that.  It starts its own ROS master (roslaunch on a private port) and, when no
