@@ -53,7 +53,7 @@ COVERED = {
         "test/rostest/define_constraint.test"],
     "make demo": [f"{HERE}::test_make_demo_on_a_short_scene"],
     "make bench-pipeline": [f"{HERE}::test_make_bench_pipeline_on_a_short_scene"],
-    "softtrack bench": ["test/python/test_track_cli.py::test_bench_prints_median_and_p99"],
+    ".venv/bin/softtrack bench": ["test/python/test_track_cli.py::test_bench_prints_median_and_p99"],
     "make bench-distance": [f"{HERE}::test_make_bench_distance_prints_median_and_p99"],
     "SOFTTRACK_DATA_MIRROR=URL make footage": [f"{HERE}::test_make_footage_from_a_mirror"],
 }
