@@ -161,6 +161,18 @@ class TrackerConfig:
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when live trackers fall below this fraction of those initialized
     min_live_fraction: float = 0.8
+    #: tracking fails when the trackers still seen (not covered by an instrument: occluded ones do
+    #: not count against min_live_fraction) are fewer than this share of those started: the few
+    #: left at the uncovered edge then decide the whole AC's motion. On simulator exp2 (the
+    #: instrument grasps and drags the AC; 120 frames, 25 fps) the AC's Jaccard fell from 0.94 to
+    #: 0.72 while they went from 33 % to 20 %, the AC re-found from that frame stayed valid at
+    #: 0.62-0.72 to the end, and soak_short.test's mean Jaccard of valid constraints fell to 0.52;
+    #: with 0.35 the claimed ACs' Jaccard was 0.895-1.0 in three runs (F1@0.8 0.91-0.97, against
+    #: 0.25 without it). On the real-texture tuning scenes it is a wash (mean Jaccard while visible,
+    #: --fps 0: real1 0.70 -> 0.55, real2 0.42 -> 0.58; 0.25 gave 0.51 / 0.54): what fails there is
+    #: the re-find after tracking ends. No effect without instrument masking (min_live_fraction
+    #: already asks for more).
+    min_visible_fraction: float = 0.35
     #: tracking fails when the live trackers' centroid lies farther than
     #: delta = delta_area_factor * sqrt(AC area) + delta_frame_factor * frame diagonal
     #: from the AC centroid (both measured in the processed frame).
@@ -404,6 +416,8 @@ class TrackerConfig:
                                                          "instrument_margin", "instrument_cover_margin")):
             raise ValueError("instrument_opening, instrument_min_area, instrument_margin and "
                              "instrument_cover_margin must be in [0, 1)")
+        if not 0.0 <= self.min_visible_fraction <= 1.0:
+            raise ValueError(f"min_visible_fraction must be in [0, 1], not {self.min_visible_fraction}")
         if self.max_refind_hops < 0:
             raise ValueError(f"max_refind_hops must be 0 (no bound) or more, not {self.max_refind_hops}")
         if self.lk_levels < 1 or self.max_trackers < 3 or self.buffer_interval < 1:

@@ -501,7 +501,8 @@ class Tracker:
         tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
         live = len(tr.points)
         if live < max(cfg.min_trackers, cfg.min_homography_points) or \
-                live < cfg.min_live_fraction * (tr.n_started - len(tr.hidden_ref)):
+                live < cfg.min_live_fraction * (tr.n_started - len(tr.hidden_ref)) or \
+                live < cfg.min_visible_fraction * tr.n_started:  # most of the AC is covered
             return False
         motion = motion_model.fit(tr.ref_points, tr.points, cfg)
         if motion is None or not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, cfg.max_area_change):
