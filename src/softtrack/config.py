@@ -134,6 +134,18 @@ class TrackerConfig:
     #: margin here gave mean J while visible 0.49 and the AC claimed in 63 % of the in-view frames
     #: with the instrument under half of it; 0.04: 0.76 and 90 %; no masking: 0.65 and 86 %
     instrument_cover_margin: float = 0.04
+    #: both margins above are at most this share of the AC's size (sqrt of the drawn AC's area;
+    #: 0 = no cap): a share of the frame can be most of a small AC, and an instrument at its edge
+    #: then leaves it too few trackers (real2-4: AC 47 px, margins 16/23 px at 320x256). Not the
+    #: default: the scenes do not agree (17 Dec, seed 0, 300 frames, --fps 25, load 5-9; repeated
+    #: runs of one setting differ by up to 0.14 of mean J). Mean J while visible / F1@0.8 strict,
+    #: none -> 0.4: tuning real1 0.57-0.69 / 0.40-0.47 -> 0.59 / 0.36, real2 0.41 / 0.21 -> 0.70 /
+    #: 0.77; held out real3 0.59-0.65 / 0.52-0.60 -> 0.79 / 0.72, real4 0.42-0.53 / 0.33-0.66 ->
+    #: 0.69 / 0.60 (recovery after the blackout 9-25 -> 1 frames); simulator exp1-5 mean 0.866 /
+    #: 0.881 -> 0.871 / 0.832 (exp4 F1@0.8 0.80 -> 0.66). 0.25: real4 and exp5 worse, real3's
+    #: F1@0.8 0.52-0.60 -> 0.29-0.30. A capped margin also seeds more trackers on what the colour
+    #: rule misses of an instrument (tools frame 0012)
+    instrument_ac_margin: float = 0.0
     min_homography_points: int = 8
     #: trackers that leave the image are out of view, not lost: they do not count towards the
     #: failure fraction (thesis: they do, so an AC sliding out of view fails at 20 % outside)
@@ -413,9 +425,10 @@ class TrackerConfig:
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",
-                                                         "instrument_margin", "instrument_cover_margin")):
-            raise ValueError("instrument_opening, instrument_min_area, instrument_margin and "
-                             "instrument_cover_margin must be in [0, 1)")
+                                                         "instrument_margin", "instrument_cover_margin",
+                                                         "instrument_ac_margin")):
+            raise ValueError("instrument_opening, instrument_min_area, instrument_margin, "
+                             "instrument_cover_margin and instrument_ac_margin must be in [0, 1)")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"min_visible_fraction must be in [0, 1], not {self.min_visible_fraction}")
         if self.max_refind_hops < 0:

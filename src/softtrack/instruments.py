@@ -66,11 +66,25 @@ def grow(mask: np.ndarray, radius: float) -> np.ndarray:
     return cv2.compare(distance, float(radius), cv2.CMP_LE)
 
 
-def instrument_masks(color: np.ndarray, config: TrackerConfig) -> Tuple[np.ndarray, np.ndarray]:
+def margins_px(config: TrackerConfig, diagonal: float, ac_size: Optional[float]) -> Tuple[float, float]:
+    """The (cover, seeding) margins in px of a frame whose diagonal is ``diagonal`` px: shares of
+    it (``instrument_cover_margin``, ``instrument_margin``), each at most ``instrument_ac_margin``
+    times ``ac_size`` (the AC's size, sqrt of its area, in the same px) when both are > 0. A margin
+    of the frame can be most of a small AC: an instrument at its edge then leaves it no tracker."""
+    margins = (config.instrument_cover_margin * diagonal, config.instrument_margin * diagonal)
+    if ac_size is None or not ac_size > 0 or not config.instrument_ac_margin > 0:
+        return margins
+    cap = config.instrument_ac_margin * float(ac_size)
+    return min(margins[0], cap), min(margins[1], cap)
+
+
+def instrument_masks(color: np.ndarray, config: TrackerConfig,
+                     ac_size: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
     """255 where ``color`` (BGR at processing scale) shows an instrument, by the rule of this
     module's docstring and ``config``'s ``instrument_*`` parameters (sizes as shares of the frame,
     so the same at any resolution), grown by ``instrument_cover_margin`` and by
-    ``instrument_margin``. The second is where no tracker may start; the first, narrower, is what
+    ``instrument_margin`` (both capped by the AC's size ``ac_size``, px of ``color``: margins_px).
+    The second is where no tracker may start; the first, narrower, is what
     covers a tracker LK still follows (near an instrument's edge it is on tissue), and what the
     AC's ``occluded_fraction`` is measured on."""
     h, w = color.shape[:2]
@@ -84,27 +98,28 @@ def instrument_masks(color: np.ndarray, config: TrackerConfig) -> Tuple[np.ndarr
     core = neutral_pixels(small, config.instrument_max_redness)
     core = drop_small_regions(core, int(round(config.instrument_opening * diagonal)),
                               config.instrument_min_area * sw * sh)
-    masks = [grow(core, margin * diagonal) for margin in (config.instrument_cover_margin,
-                                                            config.instrument_margin)]
+    masks = [grow(core, margin) for margin in margins_px(config, diagonal,
+                                                         None if ac_size is None else ac_size * f)]
     if f < 1.0:
         masks = [cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST) for m in masks]
     return masks[0], masks[1]
 
 
-def instrument_mask(color: np.ndarray, config: TrackerConfig) -> np.ndarray:
+def instrument_mask(color: np.ndarray, config: TrackerConfig, ac_size: Optional[float] = None) -> np.ndarray:
     """255 where ``color`` shows an instrument or its margin (``instrument_masks``' wider mask):
     where no tracker may start, and what tools/bench_instrument_mask.py scores."""
-    return instrument_masks(color, config)[1]
+    return instrument_masks(color, config, ac_size)[1]
 
 
 def tissue_mask(color: np.ndarray, config: TrackerConfig,
-                instruments: Optional[np.ndarray] = None) -> np.ndarray:
+                instruments: Optional[np.ndarray] = None, ac_size: Optional[float] = None) -> np.ndarray:
     """255 where new trackers may start: everywhere but the instruments (``instruments``, when
-    already computed for this frame); everywhere when ``config.instrument_masking`` is off."""
+    already computed for this frame; else made with the margins capped by ``ac_size``);
+    everywhere when ``config.instrument_masking`` is off."""
     if not config.instrument_masking:
         return np.full(color.shape[:2], 255, np.uint8)
     if instruments is None:
-        instruments = instrument_mask(color, config)
+        instruments = instrument_mask(color, config, ac_size)
     return cv2.bitwise_not(instruments)
 
 

@@ -159,6 +159,8 @@ class Tracker:
         #: (frame, its instrument masks) of the last two frames asked for (_instruments)
         self._instrument_masks: Deque[Tuple[Processed, Tuple[np.ndarray, np.ndarray]]] = \
             collections.deque(maxlen=2)
+        #: the drawn AC's size (sqrt of its area, processed px): caps the instrument margins
+        self._ac_size: Optional[float] = None
         #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
         #: scene-motion check compares with, from before an occluder reached the AC
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
@@ -180,6 +182,7 @@ class Tracker:
         self.__init__(self.config)
         p = preprocess(frame, self.config)
         poly = poly_in * self.config.scale
+        self._ac_size = float(np.sqrt(geometry.polygon_area(poly)))
         if self.config.visibility_check:  # an AC drawn on a frame that shows nothing is no AC
             self.last_visibility = judge_visibility(p.color, poly, self.config)
             if not self.last_visibility.usable:
@@ -416,7 +419,7 @@ class Tracker:
         for frame, masks in self._instrument_masks:
             if frame is p:
                 return masks[0 if covering else 1]
-        masks = instrument_masks(p.color, self.config)
+        masks = instrument_masks(p.color, self.config, self._ac_size)
         self._instrument_masks.append((p, masks))
         return masks[0 if covering else 1]
 
@@ -640,7 +643,8 @@ def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
                         config: TrackerConfig, hops: int = 0) -> Optional[Template]:
     """A tracking frame's template: the features inside the AC (``hops`` re-finds from the drawing)."""
     # an instrument's features would match the instrument wherever it is later
-    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(p.color, config)
+    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(
+        p.color, config, ac_size=np.sqrt(geometry.polygon_area(polygon)))
     features = detect(detector, feature_image(p, config), inside, config.max_template_features)
     if len(features) < config.min_trackers:
         return None
@@ -654,8 +658,8 @@ def trackers_off_instruments(outcome: ReinitOutcome, color: np.ndarray, config: 
     remain to track. Unchanged when instrument_masking is off."""
     if not outcome.accepted or not config.instrument_masking:
         return outcome
-    if instruments is None:
-        instruments = instrument_mask(color, config)
+    if instruments is None:  # margins capped by the size of the AC found
+        instruments = instrument_mask(color, config, np.sqrt(geometry.polygon_area(outcome.polygon)))
     kept = off_instruments(outcome.tracker_features, instruments)
     if len(kept) < max(config.min_trackers, config.min_homography_points):
         return ReinitOutcome(None, outcome.reliability, f"refused: {len(kept)} trackers off the instruments",

@@ -135,6 +135,37 @@ def test_a_tracker_lost_where_an_instrument_reaches_its_window_is_covered_not_lo
         True, False, True, False]
 
 
+def test_margins_are_capped_by_the_ac_size_when_asked():
+    config = TrackerConfig(instrument_margin=0.05, instrument_cover_margin=0.04, instrument_ac_margin=0.2)
+    assert instruments.margins_px(config, 400.0, 50.0) == pytest.approx((10.0, 10.0))  # capped: 0.2 x 50
+    assert instruments.margins_px(config, 400.0, 500.0) == pytest.approx((16.0, 20.0))  # the frame's
+    assert instruments.margins_px(config, 400.0, None) == pytest.approx((16.0, 20.0))
+    off = TrackerConfig(instrument_margin=0.05, instrument_cover_margin=0.04, instrument_ac_margin=0.0)
+    assert instruments.margins_px(off, 400.0, 50.0) == pytest.approx((16.0, 20.0))
+    with pytest.raises(ValueError):
+        TrackerConfig(instrument_ac_margin=-0.1)
+
+
+def test_a_small_ac_beside_a_real_instrument_keeps_more_trackers_with_the_margin_capped_by_its_size():
+    """A 100 px AC (50 px at the processing scale) whose corner touches the irrigator of tools frame
+    0012 (12 % of it on the loosely drawn mask): the frame's margin (25 px at 370x270) masks half of
+    it; capped at 0.2 of its size more trackers start, and none on the instrument itself (the drawn
+    mask eroded by its band of tissue)."""
+    color, truth = tools_frame(12)
+    body = cv2.erode(truth.astype(np.uint8), np.ones((13, 13), np.uint8))
+    polygon = np.array([[420, 400], [520, 400], [520, 500], [420, 500]], float)
+    counts = {}
+    for cap in (0.0, 0.2):
+        tracker = Tracker(TrackerConfig(instrument_ac_margin=cap))
+        try:
+            tracker.init(color, polygon)
+            counts[cap] = len(tracker.tracker_points)
+            assert not instruments.on_mask(body, tracker.tracker_points).any(), cap
+        finally:
+            tracker.close()
+    assert counts[0.2] >= 1.3 * counts[0.0], counts
+
+
 def test_thesis_preset_has_no_instrument_masking():
     assert not TrackerConfig.preset("thesis").instrument_masking
     assert TrackerConfig.preset("realtime").instrument_masking
