@@ -135,6 +135,22 @@ def test_constraints_lost_on_the_way_to_the_driver_close_the_trackers_books():
     assert any("the tracker node processed 3377 frames, answered 3370" in f for f in judge(s, args))
 
 
+def test_lost_answers_of_dropped_frames_are_not_counted_as_processed_frames_lost():
+    """overload.test, 17 Dec 2026: the tracker processed and answered 2600 frames, its mailbox
+    dropped 7209 and 7205 "dropped" answers came; the 4 seq gaps were those 4 answers, not
+    processed frames' constraints (the books were off by -4 and the test failed)."""
+    from softtrack.drivers.soak import processed_constraints_lost, tracker_books_difference
+
+    acc = healthy_summary()["accounting"]
+    acc.update(tracker_received=2600, answered=2600, constraints_lost_in_transport=4, tracker_dropped=7209,
+               tracker_dropped_answered=7205, tracker_bad=0)
+    acc["lost_by_stage"]["tracker (processed, no constraint)"] = 0
+    assert processed_constraints_lost(acc) == 0 and tracker_books_difference(acc) == 0
+    acc.update(answered=2597, constraints_lost_in_transport=7)  # and 3 of processed frames
+    acc["lost_by_stage"]["tracker (processed, no constraint)"] = 3
+    assert processed_constraints_lost(acc) == 3 and tracker_books_difference(acc) == 0
+
+
 def test_the_warm_up_shrinks_with_a_short_run_and_leaves_the_windows_frames():
     assert resolve_warmup(60.0) == 5.0
     assert resolve_warmup(10.0) == 5.0

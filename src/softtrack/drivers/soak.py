@@ -626,6 +626,7 @@ class Soak:
                                - count(tr0, "bad_image") - count(tr0, "size_change")),
                # (a restarted node numbers from 0 again: no gap there)
                "constraints_lost_in_transport": sum(max(0, b - a - 1) for a, b in zip(seqs, seqs[1:]))}
+        acc["processed_constraints_lost"] = processed_constraints_lost(acc)
         a = acc
         lost_in = {  # frames lost at each stage, and how many of them that stage counted
             # the tracker's input is the rectified left image, made from the left image and its
@@ -649,7 +650,7 @@ class Soak:
             "dense cloud (paired, no rectified image)": a["dense_left_refused"],
             "tracker subscriber (rectified, never reached the tracker's mailbox)": a["tracker_lost_in_transport"],
             "tracker mailbox (dropped, newest wins)": a["tracker_dropped"],
-            "tracker (processed, no constraint)": a["tracker_bad"] + a["constraints_lost_in_transport"],
+            "tracker (processed, no constraint)": a["tracker_bad"] + a["processed_constraints_lost"],
         }
         acc["lost_by_stage"] = lost_in
         # the dense cloud's own books: every synchronized pair was processed or dropped with a reason
@@ -710,11 +711,22 @@ class Soak:
 
 
 # ---------------------------------------------------------------------------------------- verdict
+def processed_constraints_lost(acc: dict) -> int:
+    """Constraints of processed frames lost between the tracker node and the driver. The
+    header.seq gaps count every constraint message lost, the answers of the frames the tracker's
+    mailbox dropped too (published back to back with the next frame's answer, they are the likelier
+    to overflow the publisher's queue): those are the dropped frames whose answer never came."""
+    dropped_unanswered = max(0, acc.get("tracker_dropped", 0)
+                             - acc.get("tracker_dropped_answered", acc.get("tracker_dropped", 0)))
+    return max(0, acc.get("constraints_lost_in_transport", 0) - dropped_unanswered)
+
+
 def tracker_books_difference(acc: dict) -> int:
     """Frames the tracker node processed without a constraint reaching the driver, less those
-    counted: bad images and constraints lost in transport (0 when the books close)."""
+    counted: bad images and their constraints lost in transport (the seq gaps less the dropped
+    frames' answers that never came; 0 when the books close)."""
     return (acc["lost_by_stage"]["tracker (processed, no constraint)"] - acc["tracker_bad"]
-            - acc.get("constraints_lost_in_transport", 0))
+            - processed_constraints_lost(acc))
 
 
 def judge(s: dict, args) -> List[str]:
