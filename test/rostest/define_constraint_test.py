@@ -95,8 +95,11 @@ class DefineConstraintTest(unittest.TestCase):
                 tool.kill()
                 out = tool.communicate()[0]
         self.assertTrue(valid, "no valid ActiveConstraint after the clicks; tool said:\n" + out[-2000:])
-        poly = np.array([[p.x, p.y] for p in valid[0].polygon])
-        self.assertEqual(len(poly), 4)
+        poly = np.array([[p.x, p.y] for p in valid[0].polygon], np.float32)
+        # the tracker publishes the AC with its edges split (so that they can bend with the tissue):
+        # the four clicked corners are what is left once the points along straight edges are dropped
+        corners = cv2.approxPolyDP(poly.reshape(-1, 1, 2), 2.0, True).reshape(-1, 2)
+        self.assertEqual(len(corners), 4, f"{len(poly)} vertices, {len(corners)} corners")
         centre = poly.mean(axis=0)
         self.assertTrue(160 < centre[0] < 480 and 90 < centre[1] < 270, f"polygon centre {centre}")
 

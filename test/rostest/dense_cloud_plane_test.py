@@ -267,8 +267,10 @@ class DenseCloudPlaneTest(unittest.TestCase):
         deadline = time.time() + 5.0
         while time.time() < deadline:
             d = self.diagnostics or {}
+            # (the status is a snapshot of up to a second ago: wait for one that counts what came)
             if (all(int(d.get(k, 0)) >= 1 for k in expected)
-                    and int(d.get("processed pairs", 0)) >= good_clouds):
+                    and int(d.get("processed pairs", 0)) >= good_clouds
+                    and int(d.get("rectified left images", 0)) >= len(self.rect_images) - 2):
                 break
             time.sleep(0.2)
         d = self.diagnostics
