@@ -207,7 +207,7 @@ class TrackerConfig:
     #: and >= 0.98 of the AC's; darkened to 10 % <= 0.07 of the frame's; blown out (x6 + 40)
     #: <= 0.29; behind 95 % haze <= 0.23; behind 70 % haze >= 0.52 and >= 0.64 of the AC's. On the
     #: simulator it fires only where the AC is totally hidden by exp3's dense smoke, never in the
-    #: light smoke of exp3 or exp5 Judged at 320 wide (the ROS pipeline; --width 320) the same
+    #: light smoke of exp3 or exp5. Judged at 320 wide (the ROS pipeline; --width 320) the same
     #: conditions fire or not alike.
     visibility_check: bool = True
     visibility_blocks_across: int = 80
