@@ -140,8 +140,10 @@ class TimeJumpTest(unittest.TestCase):
         mixed = [m for _, m in self.since(self.distances, 0) if m.level != UNKNOWN
                  and abs((m.header.stamp - m.constraint_stamp).to_sec()) > 1.0]
         self.assertFalse(mixed, f"{len(mixed)} levels from a pose and a constraint seconds apart")
-        self.assertTrue([m for _, m in self.since(self.distances, t_resume) if m.level != UNKNOWN
-                         and m.tool_frame == "psm1_tool_tip"], "psm1 never measured after the jumps and pause")
+        after = [m for _, m in self.since(self.distances, t_resume) if m.tool_frame == "psm1_tool_tip"]
+        self.assertTrue([m for m in after if m.level != UNKNOWN],
+                        "psm1 never measured after the jumps and pause; its reasons: "
+                        + "; ".join(sorted({m.reason for m in after}))[:600])
         logs = [m for _, m in self.since(self.logs, 0)]
         tf_warnings = [m for m in logs if "TF_OLD_DATA" in m.msg or "TF_REPEATED_DATA" in m.msg]
         cleared = [m for m in logs if "Clearing TF buffer" in m.msg]

@@ -106,6 +106,7 @@ class ToolDistanceNode:
         self.warn = float(rospy.get_param("~warn_distance", 0.015))
         self.stop = float(rospy.get_param("~stop_distance", 0.006))
         self.max_age = float(rospy.get_param("~max_age", 0.5))
+        self.future_constraints = 0  # constraint messages ignored: stamped ahead of ROS time
         self.radius = float(rospy.get_param("~instrument_radius", 0.0045))
         self.length = float(rospy.get_param("~instrument_length", 0.2))
         self.max_points = int(rospy.get_param("~max_points", 8000))
@@ -147,7 +148,15 @@ class ToolDistanceNode:
         start_periodic("tool distance: poll", self.period, lambda: self.update(force=False))
 
     def on_constraint(self, msg):
-        self.check_time_jump()  # a new timeline's first message must not be judged against the old's
+        now = self.check_time_jump()  # a new timeline's first message must not be judged against the old's
+        if not now.is_zero() and (msg.header.stamp - now).to_sec() > self.max_age:
+            # stamped ahead of ROS time: the old timeline's, arriving after time went back (a bag
+            # loop). Taken in, it would stand as the newest over every message of the new timeline,
+            # and a "lost" (which ends everything up to the newest) would bar them all.
+            self.future_constraints += 1
+            rospy.logwarn_throttle(5.0, "tool distance: a constraint stamped %.2f s ahead of ROS time "
+                                   "ignored (time went back?)", (msg.header.stamp - now).to_sec())
+            return
         with self.lock:
             self.constraint_arrivals.arrived()
             newest = self.history.seen(msg.header.stamp.to_nsec(), msg.valid, msg.phase == "init",
