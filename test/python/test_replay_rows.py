@@ -39,3 +39,12 @@ def test_right_camera_lag_pairs_each_left_frame_with_the_nearest_right_stamp():
     right = {4 * ms: 1.003, 44 * ms: 1.046, 200 * ms: 1.2}  # the right camera stamped 4 ms later
     assert [round(v, 6) for v in right_camera_lag_ms(left, right)] == [3.0, 6.0]  # frame 80: none near
     assert right_camera_lag_ms(left, {}) == []
+
+
+def test_a_frame_answered_as_dropped_says_so():
+    figures = {"arrivals": {100: 1.0, 200: 1.04}, "rectified": {},
+               "answers": {200: (1.06, SimpleNamespace(phase="tracking", processing_ms=9.0))},
+               "dropped": {100: (1.055, SimpleNamespace(phase="dropped", processing_ms=0.0))}}
+    rows = latency_rows(figures)
+    assert rows[0]["phase"] == "dropped" and rows[0]["latency_ms"] is None
+    assert rows[1]["phase"] == "tracking" and rows[1]["latency_ms"] == 20.0

@@ -188,8 +188,10 @@ def run(args) -> int:
 
 def latency_rows(figures) -> list:
     """One dict per input frame, in arrival order: its stamp, arrival (s from the first), the
-    latency to its rectified image and to its ActiveConstraint (ms, None when none came)."""
+    latency to its rectified image and to its ActiveConstraint (ms, None when none came), and its
+    answer's phase ("dropped" for a frame the tracker node had no time for, None when no answer)."""
     arrivals, answers, rect = figures["arrivals"], figures["answers"], figures.get("rectified", {})
+    dropped = figures.get("dropped", {})  # answered by the tracker node as "dropped": no latency
     if not arrivals:
         return []
     t0 = min(arrivals.values())
@@ -200,7 +202,7 @@ def latency_rows(figures) -> list:
             "stamp_ns": stamp, "arrival_s": round(t_in - t0, 4),
             "rectified_ms": round((rect[stamp] - t_in) * 1000.0, 2) if stamp in rect else None,
             "latency_ms": round((answer[0] - t_in) * 1000.0, 2) if answer else None,
-            "phase": answer[1].phase if answer else None,
+            "phase": answer[1].phase if answer else ("dropped" if stamp in dropped else None),
             "tracker_ms": round(float(answer[1].processing_ms), 2) if answer else None})
     return rows
 
