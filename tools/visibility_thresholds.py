@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from softtrack.config import TrackerConfig  # noqa: E402
+from softtrack.synthetic import blow_out, darken, haze  # noqa: E402
 from softtrack.visibility import judge_visibility  # noqa: E402
 
 DATA = Path(os.environ.get("SOFTTRACK_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -69,26 +70,6 @@ def real_frames():
         if i % 8 == 0:
             yield ("cholec", *at_640(img, None))
         i += 1
-
-
-def darken(img, gain, rng):
-    return np.clip(img * gain + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
-
-
-def blow_out(img, gain, rng):
-    return np.clip(img * gain + 40.0 + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
-
-
-def haze(img, opacity, rng):
-    """Smoke: a grey-white veil of about ``opacity`` (slowly varying), which also blurs."""
-    h, w = img.shape[:2]
-    # the veil varies smoothly, over tens of pixels (as the simulator's smoke, render.py)
-    coarse = cv2.GaussianBlur(rng.normal(0, 1, (h // 16 + 1, w // 16 + 1)).astype(np.float32), (0, 0), 2.0)
-    vary = cv2.resize(coarse / max(float(coarse.std()), 1e-6), (w, h), interpolation=cv2.INTER_CUBIC)
-    alpha = np.clip(opacity + 0.08 * vary, 0, 1)[..., None]
-    out = img * (1 - alpha) + np.array([215, 215, 220], np.float32) * alpha
-    out = cv2.GaussianBlur(out.astype(np.float32), (0, 0), 1.0 + 2.0 * opacity)
-    return np.clip(out + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
 
 
 #: (name, degradation, whether it must fire: True, must not: False, either: None)

@@ -116,3 +116,29 @@ def iter_blackout_sequence(n_frames: int, out_size=(1280, 720), every: int = 60,
     blackouts = [(s, s + length) for s in range(every, n_frames, every)]
     jumps = [(b, 25.0 * ((i % 2) * 2 - 1), 15.0) for i, (_, b) in enumerate(blackouts)]
     return make_sequence(n_frames, Motion(out_size=out_size, jumps=jumps), blackouts)
+
+
+# --- a real frame made unusable, as a total occlusion, a blown-out exposure or smoke would: the
+# cases the visibility check (softtrack.visibility) must and must not fire on; its test and
+# tools/visibility_thresholds.py use the same ones
+
+def darken(img, gain, rng):
+    """Darkened to ``gain`` of its brightness, with sensor noise."""
+    return np.clip(img * gain + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+
+
+def blow_out(img, gain, rng):
+    """Over-exposed: ``gain`` times brighter plus 40, with sensor noise."""
+    return np.clip(img * gain + 40.0 + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+
+
+def haze(img, opacity, rng):
+    """Smoke: a grey-white veil of about ``opacity`` (slowly varying), which also blurs."""
+    h, w = img.shape[:2]
+    # the veil varies smoothly, over tens of pixels (as the simulator's smoke, render.py)
+    coarse = cv2.GaussianBlur(rng.normal(0, 1, (h // 16 + 1, w // 16 + 1)).astype(np.float32), (0, 0), 2.0)
+    vary = cv2.resize(coarse / max(float(coarse.std()), 1e-6), (w, h), interpolation=cv2.INTER_CUBIC)
+    alpha = np.clip(opacity + 0.08 * vary, 0, 1)[..., None]
+    out = img * (1 - alpha) + np.array([215, 215, 220], np.float32) * alpha
+    out = cv2.GaussianBlur(out.astype(np.float32), (0, 0), 1.0 + 2.0 * opacity)
+    return np.clip(out + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)

@@ -12,7 +12,7 @@ import pytest
 
 from softtrack.config import TrackerConfig
 from softtrack.geometry import PolygonError, polygon_centroid, polygon_jaccard
-from softtrack.synthetic import Motion, data_dir, make_sequence
+from softtrack.synthetic import Motion, blow_out, darken, data_dir, haze, make_sequence
 from softtrack.tracker import REINIT, Tracker
 from softtrack.visibility import judge_visibility
 
@@ -51,25 +51,6 @@ def real_frames():
             small, s = at_640(img)
             out.append((f"cholec {i}", small, central_ac(*img.shape[1::-1]) * s))
     return out
-
-
-def darken(img, gain, rng):
-    return np.clip(img * gain + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
-
-
-def blow_out(img, gain, rng):
-    return np.clip(img * gain + 40.0 + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
-
-
-def haze(img, opacity, rng):
-    """Smoke: a grey-white veil of about ``opacity``, varying smoothly by ~8 %, that also blurs."""
-    h, w = img.shape[:2]
-    coarse = cv2.GaussianBlur(rng.normal(0, 1, (h // 16 + 1, w // 16 + 1)).astype(np.float32), (0, 0), 2.0)
-    vary = cv2.resize(coarse / max(float(coarse.std()), 1e-6), (w, h), interpolation=cv2.INTER_CUBIC)
-    alpha = np.clip(opacity + 0.08 * vary, 0, 1)[..., None]
-    out = cv2.GaussianBlur((img * (1 - alpha) + np.array([215, 215, 220]) * alpha).astype(np.float32), (0, 0),
-                           1.0 + 2.0 * opacity)
-    return np.clip(out + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
 
 
 @pytest.mark.parametrize("width", [640, 320])
