@@ -29,6 +29,15 @@ from softtrack.geometry import polygon_jaccard
 # and layout (fixtures), and its checks of a fetched copy
 from test_footage import assert_good_copy, files_under, layout, server, subset  # noqa: F401
 
+
+@pytest.fixture(autouse=True)
+def as_typed_at_a_shell(monkeypatch):
+    """The commands run as a user types them at a shell, not as a sub-make of `make test`: a make
+    started with the outer make's MAKELEVEL/MAKEFLAGS prints "make[1]: Entering directory" lines
+    (and takes its flags)."""
+    for name in ("MAKELEVEL", "MAKEFLAGS", "MFLAGS", "MAKEOVERRIDES"):
+        monkeypatch.delenv(name, raising=False)
+
 REPO = Path(__file__).resolve().parents[2]
 HERE = "test/python/test_readme_commands.py"
 PYTHON_BLOCK = "```python block"
