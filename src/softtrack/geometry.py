@@ -29,10 +29,15 @@ def as_polygon(points: Sequence[Sequence[float]]) -> np.ndarray:
     return poly
 
 
+def signed_area(poly: np.ndarray) -> float:
+    """Shoelace area, positive for counter-clockwise vertices (in x-right, y-up axes)."""
+    x, y = poly[:, 0], poly[:, 1]
+    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0
+
+
 def polygon_area(poly: np.ndarray) -> float:
     """Unsigned shoelace area."""
-    x, y = poly[:, 0], poly[:, 1]
-    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
+    return abs(signed_area(poly))
 
 
 def polygon_centroid(poly: np.ndarray) -> np.ndarray:
@@ -193,9 +198,4 @@ def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: flo
     if a0 <= 0 or not (1.0 / max_area_change <= a1 / a0 <= max_area_change):
         return False
     # orientation must be preserved (no mirror image)
-    return _signed_area(poly) * _signed_area(moved) > 0
-
-
-def _signed_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0
+    return signed_area(poly) * signed_area(moved) > 0

@@ -302,31 +302,12 @@ def densify(polygon: np.ndarray, max_vertices: int = _MAX_VERTICES) -> np.ndarra
 
 
 def is_simple(polygon: np.ndarray) -> bool:
-    """Whether no two non-adjacent edges of the closed polygon meet (vectorised: the tracker
-    checks every claimed polygon; ``geometry.is_self_intersecting`` is for drawn ones)."""
+    """Whether no two non-adjacent edges of the closed polygon meet (a triangle: whether it has an
+    area)."""
     a = np.asarray(polygon, np.float64).reshape(-1, 2)
-    n = len(a)
-    if n < 4:
-        return n == 3 and geometry.polygon_area(a) > 0
-    b = np.roll(a, -1, axis=0)
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    # only edges whose bounding boxes overlap can meet: a few per edge on a polygon, so the exact
-    # test runs on those pairs, not on all N^2
-    boxes = ((lo[:, None, 0] <= hi[None, :, 0]) & (lo[None, :, 0] <= hi[:, None, 0])
-             & (lo[:, None, 1] <= hi[None, :, 1]) & (lo[None, :, 1] <= hi[:, None, 1]))
-    i, j = np.nonzero(np.triu(boxes, k=2))
-    keep = ~((i == 0) & (j == n - 1))  # the first and the last edge share vertex 0
-    i, j = i[keep], j[keep]
-    if len(i) == 0:
-        return True
-
-    def orient(p, q, r):  # sign of the turn p -> q -> r, per pair
-        return np.sign((q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0]))
-
-    a1, a2, b1, b2 = a[i], b[i], a[j], b[j]
-    cross = ((orient(a1, a2, b1) * orient(a1, a2, b2) <= 0)
-             & (orient(b1, b2, a1) * orient(b1, b2, a2) <= 0))
-    return not bool(np.any(cross))
+    if len(a) < 4:
+        return len(a) == 3 and geometry.polygon_area(a) > 0
+    return not geometry.is_self_intersecting(a)
 
 
 def is_fold_free(motion: Motion, ref_polygon: np.ndarray, polygon: np.ndarray) -> bool:
@@ -339,7 +320,7 @@ def is_fold_free(motion: Motion, ref_polygon: np.ndarray, polygon: np.ndarray) -
         return False
     if not motion.deformable:
         return True
-    if _signed_area(polygon) * _signed_area(ref_polygon) <= 0 or not is_simple(polygon):
+    if geometry.signed_area(polygon) * geometry.signed_area(ref_polygon) <= 0 or not is_simple(polygon):
         return False
     lo, hi = ref_polygon.min(axis=0), ref_polygon.max(axis=0)
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], _FOLD_GRID), np.linspace(lo[1], hi[1], _FOLD_GRID))
@@ -359,7 +340,3 @@ def is_fold_free(motion: Motion, ref_polygon: np.ndarray, polygon: np.ndarray) -
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
-
-def _signed_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0
