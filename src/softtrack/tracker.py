@@ -345,7 +345,8 @@ class Tracker:
         if self.config.scene_recovery and last_good is not None and self.config.refind_allowed(self._scene_hops):
             self._scene = SceneMotion(self._prev.gray, last_good, self.config,
                                       appearance=self._clean_appearance(track, last_h),
-                                      mask=tissue_mask(self._prev.color, self.config))
+                                      mask=tissue_mask(self._prev.color, self.config,
+                                                       self._instruments(self._prev)))
         self._healthy.clear()
 
     def _unseen(self, t0: float) -> TrackResult:
