@@ -230,6 +230,27 @@ class Tracker:
         """The surgeon's manual switch: the next frame starts a re-initialization."""
         self._force = True
 
+    def cut(self) -> None:
+        """The next frame does not continue the previous one (time went back, a bag looped, the
+        AC was restored on a frame of another time): nothing is tracked, followed or caught up
+        across the cut. The AC (if any) is dropped, the scene follower and a running
+        re-initialization (whose catch-up would track from a frame before the cut) are ended, and
+        the AC is re-found from the model buffer in the frames after it; no polygon is claimed
+        on the next frame. The model buffer's templates are kept: they are the tissue's look,
+        not its place."""
+        if self._size is None:
+            return  # nothing to cut before init()
+        self._force = False
+        self._track = None
+        self._prev = None
+        self._scene = None
+        self._healthy.clear()
+        self._instrument_masks.clear()
+        self._phase = REINIT
+        worker = self._worker
+        if worker is not None:
+            worker.cancel_reinit()
+
     def close(self) -> None:
         """Stops the background worker (the tracker can be init()-ed again)."""
         if self._worker is not None:

@@ -482,3 +482,77 @@ def test_reinit_running_says_when_the_worker_re_initializes(panning_sequence):
     thesis.force_reinit()
     thesis.update(seq.frames[1])
     assert not thesis.reinit_running
+
+
+def test_cut_ends_the_scene_follower_and_claims_nothing_across_it(blackout_sequence):
+    """A time jump back (a looping bag) is a cut: the scene follower that is waiting to re-claim the
+    AC after a black-out must not re-claim it in the first frames of the new timeline, which it
+    would take for the scene come back (test_realtime_refinds_the_region_at_its_shifted_place);
+    the AC is found again by re-initialization on frames after the cut, where it really is."""
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime", scene_recovery=True))
+    tr.init(seq.frames[0], seq.polygon)
+    for f in seq.frames[1:28]:  # 25-27 black: the AC is lost, the scene follower waits
+        tr.update(f)
+    assert tr._scene is not None, "precondition: the scene follower is waiting"
+    recoveries = tr.scene_recoveries
+    tr.cut()
+    # the bag from near its start again (the tissue ~40 px from frame 24's place), black-out and
+    # all (which loses the AC again: the scene follower may re-claim it then, not before)
+    timeline = list(range(2, 70))
+    first = tr.update(seq.frames[timeline[0]])
+    assert first.polygon is None and first.phase == REINIT
+    claimed = []
+    for i in timeline[1:]:
+        time.sleep(0.03)
+        r = tr.update(seq.frames[i])
+        if r.polygon is not None:
+            if not claimed:
+                assert tr.scene_recoveries == recoveries, "the scene follower re-claimed the AC across the cut"
+            claimed.append((i, r))
+    tr.close()
+    assert claimed, "never re-found after the cut"
+    worst = min(polygon_jaccard(r.polygon, seq.truth[i]) for i, r in claimed)
+    assert worst >= 0.85, f"worst Jaccard after the cut {worst:.3f}"
+
+
+def test_cut_drops_a_running_reinitialization(blackout_sequence):
+    """A re-initialization started before the cut would catch its AC up through the frames after
+    it (tracking across the cut): it is dropped, and the first AC claimed after the cut comes from
+    a re-initialization on a frame after it."""
+    seq = blackout_sequence
+    tr = Tracker(TrackerConfig.preset("realtime", scene_recovery=False))
+    tr.init(seq.frames[0], seq.polygon)
+    for f in seq.frames[1:25]:
+        tr.update(f)
+    tr.force_reinit()
+    r = tr.update(seq.frames[30])  # the worker starts looking for the AC in this frame
+    assert r.phase == REINIT and tr.reinit_running
+    cut_at = r.frame
+    tr.cut()
+    assert not tr.reinit_running
+    claimed = []
+    for i in range(0, 40):  # the new timeline
+        time.sleep(0.03)
+        r = tr.update(seq.frames[i])
+        if r.polygon is not None:
+            claimed.append((i, r))
+    tr.close()
+    assert claimed, "never re-found after the cut"
+    accepted = [o for o in tr.reinit_history if o.accepted]
+    assert accepted and min(o.frame for o in accepted) > cut_at, \
+        [(o.frame, o.accepted) for o in tr.reinit_history]
+    worst = min(polygon_jaccard(r.polygon, seq.truth[i]) for i, r in claimed)
+    assert worst >= 0.85, f"worst Jaccard after the cut {worst:.3f}"
+
+
+def test_cut_before_init_does_nothing_and_thesis_reinitializes_after_it(panning_sequence):
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("thesis"))
+    tr.cut()  # nothing to cut yet
+    tr.init(seq.frames[0], seq.polygon)
+    assert tr.update(seq.frames[1]).phase == TRACKING
+    tr.cut()
+    before = len(tr.reinit_history)
+    r = tr.update(seq.frames[2])  # thesis: re-initialized on this very frame, not tracked into it
+    assert len(tr.reinit_history) == before + 1 and r.phase in (REINIT, TRACKING)

@@ -256,6 +256,36 @@ class TrackerNodeTest(unittest.TestCase):
             self.assertEqual(len(fatal), 1, text)
             self.assertIn("bad parameter", fatal[0])
 
+    def test_6_a_new_camera_size_refinds_the_drawn_ac_not_the_last_place(self):
+        """The camera comes back at another size (960x540 for 25+ frames: a new camera mode) with
+        the view moved (the clip from its start: the last AC's place is frame 74's). The skipped
+        frames are answered, none valid; then the AC defined by set_constraint (test_2, persisted)
+        is rescaled and re-found: every valid AC is where the tissue is, never the last polygon
+        rescaled onto a frame whose tissue has moved."""
+        self.stream(range(50, 75))  # the AC tracked to the clip's end (test_4 left it at frame 49)
+        full = make_sequence(75, Motion(pan=(2.0, 1.0)))
+        big = [cv2.resize(f, (960, 540), interpolation=cv2.INTER_AREA) for f in full.frames]
+        truth = [t * 0.75 for t in full.truth]
+        rate = rospy.Rate(RATE)
+        sent = []
+        for i in range(len(big)):
+            sent.append((i, self.publish(big[i])))
+            rate.sleep()
+        time.sleep(1.0)
+        with self.lock:
+            got = [(i, self.received.get(s.to_nsec())) for i, s in sent]
+        answered = [(i, m) for i, m in got if m is not None]
+        self.assertGreaterEqual(len(answered), 0.9 * len(sent), "frames of the new size not answered")
+        valid = [(i, m) for i, m in answered if m.valid]
+        self.assertTrue(valid, "the AC was never re-found at the new size; phases: "
+                        + ", ".join(sorted({m.phase for _, m in answered})))
+        self.assertGreaterEqual(valid[0][0], 24, "a valid AC among the skipped frames")
+        jac = [polygon_jaccard(np.array([[p.x, p.y] for p in m.polygon]), truth[i]) for i, m in valid]
+        rospy.loginfo("size change: first valid AC at frame %d of the new size, Jaccard min %.3f mean %.3f",
+                      valid[0][0], min(jac), float(np.mean(jac)))
+        self.assertGreaterEqual(min(jac), 0.8, f"a valid AC off the tissue at the new size: {jac[:5]}")
+        self.assertEqual((valid[-1][1].image_width, valid[-1][1].image_height), (960, 540))
+
 
 if __name__ == "__main__":
     rostest.rosrun("softtrack", "tracker_node", TrackerNodeTest)

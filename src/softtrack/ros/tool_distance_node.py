@@ -106,7 +106,7 @@ class ToolDistanceNode:
         self.warn = float(rospy.get_param("~warn_distance", 0.015))
         self.stop = float(rospy.get_param("~stop_distance", 0.006))
         self.max_age = float(rospy.get_param("~max_age", 0.5))
-        self.future_constraints = 0  # constraint messages ignored: stamped ahead of ROS time
+        self.future_constraints = 0  # constraint and points messages ignored: stamped ahead of ROS time
         self.radius = float(rospy.get_param("~instrument_radius", 0.0045))
         self.length = float(rospy.get_param("~instrument_length", 0.2))
         self.max_points = int(rospy.get_param("~max_points", 8000))
@@ -124,6 +124,11 @@ class ToolDistanceNode:
         self.last_now = None  # ROS time of the last update, to see time jump back
         self.dropped_reason = ""  # why there are no constraint points although some came
         self.lock = threading.Lock()
+        # update() runs in three threads (the poll, a constraint, new points): each decides and
+        # publishes under this lock, so that the messages go out in the order of the decisions (a
+        # level decided just before the constraint was lost, published just after the UNKNOWN that
+        # loss caused, would stand as the last word). Taken before self.lock, never inside it.
+        self.publish_lock = threading.RLock()
         self.index = None
         self.cloud_frame = ""
         self.cloud_stamp = rospy.Time(0)
@@ -173,7 +178,14 @@ class ToolDistanceNode:
         except ValueError as exc:
             rospy.logerr_throttle(5.0, "tool distance: constraint points skipped: %s", exc)
             return
-        self.check_time_jump()
+        now = self.check_time_jump()
+        if not now.is_zero() and (msg.header.stamp - now).to_sec() > self.max_age:
+            # the old timeline's points, arriving after time went back: taken in, they would stand
+            # as the newest and turn away every newer cloud of the new timeline as late
+            self.future_constraints += 1
+            rospy.logwarn_throttle(5.0, "tool distance: constraint points stamped %.2f s ahead of ROS time "
+                                   "ignored (time went back?)", (msg.header.stamp - now).to_sec())
+            return
         stamp = msg.header.stamp.to_nsec()
         with self.lock:
             self.cloud_arrivals.arrived()
@@ -245,6 +257,10 @@ class ToolDistanceNode:
         return np.array([p.x, p.y, p.z]), -z_axis, t.header.stamp
 
     def update(self, force: bool):
+        with self.publish_lock:
+            self._update(force)
+
+    def _update(self, force: bool):
         now = self.check_time_jump()
         with self.lock:
             index, frame, stamp = self.index, self.cloud_frame, self.cloud_stamp

@@ -40,7 +40,10 @@ before the next image's answer: answers keep the images' order), so that every i
 an answer.  Under sustained overload while the re-initialization worker runs, the processing
 thread waits ``~yield_to_reinit`` (default 1.0) times its last frame's time before the next one
 (softtrack.ros.reinit_pacing; 0 = never wait).  Bad images get a throttled error naming the
-reason and are counted; the node lives on.
+reason, are counted and answered as "dropped"; the node lives on.  Images of another size are
+skipped (answered "dropped") until 25 of them have come (a new camera mode): then the persisted
+definition is rescaled to the new size and re-found by re-initialization, as after a restart, never
+the last polygon placed on the new frame.
 """
 
 from __future__ import annotations
@@ -224,7 +227,6 @@ class TrackerNode:
                        "time_jump": 0, "state_error": 0, "dropped_in_transport": 0}
         self.last_error = ""
         self.last_ms = float("nan")
-        self.last_polygon = None  # the last claimed AC, input pixels (to follow a size change)
         self.last_frame_id = ""
 
         self.pub_constraint = rospy.Publisher("~constraint", ActiveConstraint, queue_size=10)
@@ -233,7 +235,8 @@ class TrackerNode:
         self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
         self.last_stamp = None  # of the last received image, to see time jump back
         self.seq_gaps = SeqGaps()  # its header.seq per publisher, to count the frames lost on the way
-        self.time_jumped = False  # set by the subscriber, acted on by the processing thread
+        # time jumps back seen by the subscriber, and the count the last processed image came with
+        self.timeline, self.processed_timeline = 0, None
 
         self.session = str(rospy.get_param("/run_id", ""))
         self.store = ConstraintStore(rospy.get_param("~state_dir", "") or default_state_dir(),
@@ -362,7 +365,7 @@ class TrackerNode:
                                        (self.last_stamp - stamp).to_sec())
                 self.history.clear()
                 self.keyframes.clear()
-                self.time_jumped = True
+                self.timeline += 1
             self.last_stamp = stamp
             # roscpp numbers each message it publishes: a gap is frames lost before this callback
             # (rospy's queue of one, the publisher's queue), which nothing else would count; per
@@ -382,23 +385,28 @@ class TrackerNode:
             if not self.keyframes or (stamp - self.keyframes[-1][0]).to_sec() >= KEYFRAME_PERIOD \
                     or stamp < self.keyframes[-1][0]:
                 self.keyframes.append((stamp, msg))
-        self.mailbox.put(msg)
+            timeline = self.timeline
+        # with its timeline: the processing thread cuts the tracker before the first image it takes
+        # of a new timeline (this one or a later one, when this is dropped), not before whichever
+        # image it happens to take after the subscriber saw the jump
+        self.mailbox.put((msg, timeline))
 
     def loop(self):
         frozen = False
         while not rospy.is_shutdown():
-            msg, skipped = self.mailbox.take(0.5)
-            for old in skipped:
+            item, skipped = self.mailbox.take(0.5)
+            for old, _ in skipped:
                 # an image the tracker had no time for is answered all the same, as no AC: whoever
                 # waits for that image's constraint learns that none is claimed for it; before the
                 # newer image's answer, so that answers keep the images' order
                 self.publish(old, None, "dropped")
-            if msg is None:
+            if item is None:
                 continue
+            msg, timeline = item
             t0 = time.monotonic()
             self.reinit_pacing.frame_taken(self.mailbox.dropped)
             try:
-                self.process(msg)
+                self.process(msg, timeline)
             except Exception as exc:  # the node must outlive anything one image can do
                 self.count_error("bad_image", f"processing failed: {exc!r}")
             wait = self.reinit_pacing.wait_after(time.monotonic() - t0, self.tracker.reinit_running)
@@ -463,16 +471,20 @@ class TrackerNode:
         rospy.logwarn_throttle(5.0, "softtrack: no image for %.2f s: constraint marked lost",
                                time.monotonic() - last)
 
-    def process(self, msg):
+    def process(self, msg, timeline: int = 0):
+        """Tracks the AC into one image; ``timeline`` counts the time jumps back seen up to that
+        image (on_image): when it differs from the last processed image's, the tracker is cut."""
         self.last_frame_id = strip_frame_id(msg.header.frame_id)
         self.counts["received"] += 1
         frame = self.to_bgr(msg)
         if frame is None:
+            self.publish(msg, None, "dropped")  # answered all the same: no AC claimed for it
             return
         size = (frame.shape[1], frame.shape[0])
         with self.lock:
             if self.size is not None and size != self.size and self.defined:
                 if not self.handle_size_change(size):
+                    self.publish(msg, None, "dropped")
                     return
             self.size = size
             pending, self.pending_polygon = self.pending_polygon, None
@@ -481,8 +493,8 @@ class TrackerNode:
                 # until this node listens), placed there even if the tracker was busy when it came
                 pending = (pending[0], self.first_image_stamp, pending[2])
             restore, self.pending_restore = (self.pending_restore, None) if pending is None else (None, None)
-            with self.history_lock:
-                jumped, self.time_jumped = self.time_jumped, False
+            jumped = self.processed_timeline is not None and timeline != self.processed_timeline
+            self.processed_timeline = timeline
             prepared, self.pending_prepared = self.pending_prepared, None
             if prepared is not None and prepared.size != size:
                 prepared.tracker.close()
@@ -504,7 +516,7 @@ class TrackerNode:
                 else:
                     if jumped:
                         self.counts["time_jump"] += 1
-                        self.tracker.force_reinit()  # re-found from the model buffer, not tracked
+                        self.tracker.cut()  # re-found from the model buffer, not tracked or followed
                     result = self.tracker.update(frame)
             except FrameError as exc:
                 self.count_error("bad_image", str(exc))
@@ -515,8 +527,6 @@ class TrackerNode:
                 return
         self.counts["processed"] += 1
         self.last_ms = result.ms
-        if result.polygon is not None:
-            self.last_polygon = result.polygon
         self.publish(msg, result, result.phase)
         if self.pub_overlay.get_num_connections() > 0:
             img = draw_overlay(frame, result, self.config, hz=1000.0 / max(result.ms, 1e-3),
@@ -534,45 +544,45 @@ class TrackerNode:
     def define(self, pending, current_msg, current_frame):
         """Starts tracking a new AC on the frame it was drawn on, then brings it to the current one:
         by tracking through the frames since, or, from an older keyframe, by re-initialization
-        (the drawn frame is the surgeon's template).  The definition is persisted."""
+        (the drawn frame is the surgeon's template).  The definition is persisted.  When the drawn
+        frame is no longer kept (a time jump emptied the history), nothing is defined and None is
+        returned: the polygon placed on another frame would claim tissue it was not drawn on."""
         poly, stamp, source = pending
         size = (current_frame.shape[1], current_frame.shape[0])
         current_stamp = current_msg.header.stamp
+        if stamp is None or stamp == current_stamp:
+            result = self.tracker.init(current_frame, poly)
+            self.defined = True
+            rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+            self.persist(poly, current_frame, source)
+            return result
         with self.history_lock:
             history, keyframes = list(self.history), list(self.keyframes)
-        if stamp is not None and stamp != current_stamp:
-            recent = [m for s, m in history if s == stamp]
-            later = [m for s, m in history if stamp < s < current_stamp]
-            drawn = self.decoded(recent[0], size) if recent else None
-            if drawn is not None:
-                result = self.tracker.init(drawn, poly)
-                for m in later:
+        try:
+            drawn_msg, via_keyframe = drawn_message(stamp, current_stamp, history, keyframes)
+            drawn = self.decoded(drawn_msg, size)
+            if drawn is None:
+                raise DefinitionRefused("the frame it was drawn on is no longer usable")
+        except DefinitionRefused as exc:
+            self.last_error = f"{source} not placed: {exc}"
+            rospy.logerr("softtrack: %s; define the AC with set_constraint", self.last_error)
+            self.publish(current_msg, None, "waiting")
+            return None
+        result = self.tracker.init(drawn, poly)
+        if via_keyframe:
+            self.tracker.force_reinit()
+            rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s old; "
+                          "re-finding it now", len(poly), (current_stamp - stamp).to_sec())
+        else:
+            for s, m in history:
+                if stamp < s < current_stamp:
                     f = self.decoded(m, size)
                     if f is not None:
                         result = self.tracker.update(f)
-                result = self.tracker.update(current_frame)
-                self.defined = True
-                rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
-                self.persist(poly, drawn, source)
-                return result
-            # the nearest keyframe (within a keyframe period) stands for the frame it was drawn on
-            near = sorted((abs((s - stamp).to_sec()), i) for i, (s, _) in enumerate(keyframes))
-            key = [keyframes[near[0][1]][1]] if near and near[0][0] <= KEYFRAME_PERIOD else []
-            drawn = self.decoded(key[0], size) if key else None
-            if drawn is not None:
-                self.tracker.init(drawn, poly)
-                self.tracker.force_reinit()
-                result = self.tracker.update(current_frame)
-                self.defined = True
-                rospy.loginfo("softtrack: active constraint of %d vertices defined on a frame %.1f s "
-                              "old; re-finding it now", len(poly), (current_stamp - stamp).to_sec())
-                self.persist(poly, drawn, source)
-                return result
-            rospy.logerr("softtrack: the frame the polygon was drawn on is gone; using the latest")
-        result = self.tracker.init(current_frame, poly)
+            rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
+        result = self.tracker.update(current_frame)
         self.defined = True
-        rospy.loginfo("softtrack: active constraint of %d vertices defined", len(poly))
-        self.persist(poly, current_frame, source)
+        self.persist(poly, drawn, source)
         return result
 
     def adopt(self, prepared: PreparedDefinition, current_msg, current_frame, jumped: bool):
@@ -593,7 +603,10 @@ class TrackerNode:
         if current_stamp == prepared.stamp and not jumped:
             result = prepared.result
         elif refind or gap:
-            self.tracker.force_reinit()
+            if jumped or current_stamp < prepared.stamp:
+                self.tracker.cut()  # the drawn frame is of another timeline: nothing to follow from it
+            else:
+                self.tracker.force_reinit()
             result = self.tracker.update(current_frame)
         else:
             later = [m for s, m in kept if prepared.stamp < s < current_stamp]
@@ -643,7 +656,8 @@ class TrackerNode:
             self.last_error = f"persisted active constraint not restored: {exc}"
             rospy.logerr("softtrack: %s; waiting for set_constraint", self.last_error)
             return False
-        self.tracker.force_reinit()
+        # the drawn frame is of another time (before the restart): nothing is followed from it
+        self.tracker.cut()
         self.defined = True
         rospy.loginfo("softtrack: persisted active constraint restored; re-finding it in the current view")
         return True
@@ -684,19 +698,32 @@ class TrackerNode:
 
     def handle_size_change(self, size) -> bool:
         """Skips frames of a new size; after a second of them, follows the camera to the new size
-        (the AC rescaled and re-defined).  Returns True when the frame may be processed."""
+        (the persisted definition rescaled and re-found).  Returns True when the frame may be processed."""
         self.count_error("size_change", f"image size changed from {self.size[0]}x{self.size[1]} to "
                                         f"{size[0]}x{size[1]}")
         if size != self.new_size:
             self.new_size, self.new_size_count = size, 0
         self.new_size_count += 1
-        if self.new_size_count < 25 or self.last_polygon is None:
+        if self.new_size_count < 25:
             return False
-        scale = np.array(size, float) / np.array(self.size, float)
-        poly = np.clip(self.last_polygon * scale, 0, np.array(size, float) - 1)
-        rospy.logwarn("softtrack: image size is now %dx%d; re-defining the AC at that size", *size)
-        self.pending_polygon = (poly, None, "size_change")
         self.new_size = None
+        # the AC's last place, rescaled onto a frame a second later, would claim tissue that moved
+        # meanwhile: the definition the surgeon drew (persisted) is rescaled and re-found instead,
+        # as after a restart, and the constraint is not valid until then
+        try:
+            saved = self.store.load()
+        except StateError as exc:
+            saved, reason = None, str(exc)
+        else:
+            reason = "no persisted definition"
+        if saved is None:
+            self.defined = False
+            self.last_error = f"image size changed to {size[0]}x{size[1]}: the AC cannot be rescaled ({reason})"
+            rospy.logerr("softtrack: %s; define it again with set_constraint", self.last_error)
+            return True
+        rospy.logwarn("softtrack: image size is now %dx%d; re-finding the AC defined at %dx%d", size[0],
+                      size[1], saved.size[0], saved.size[1])
+        self.pending_polygon, self.pending_restore = None, saved
         return True
 
     # ------------------------------------------------------------------ output
