@@ -6,25 +6,31 @@
         result = tracker.update(frame)          # TrackResult: polygon or None, phase, ...
     tracker.close()
 
-Per frame: pre-processing, pyramidal Lucas-Kanade of the trackers (features detected inside the AC),
-a RANSAC homography from the trackers' positions in the reference frame (the frame their AC was
-defined or re-found in) to their current positions, and the AC polygon moved by it.  Tracking fails
-when too few trackers live or when the live ones pile up on one side; then re-initialization looks
-for the AC with the model buffer's templates.
+Per frame: pre-processing (softtrack.preprocess), then what the phase calls for. The phases and
+every change between them are in :meth:`Tracker._transition` (the table ``TRANSITIONS``):
 
-Modes.  ``thesis`` re-initializes synchronously in ``update`` (each failed frame waits for it, as in
-the thesis).  ``realtime`` hands re-initialization to a background worker: ``update`` returns at
-once with phase ``reinit`` and no polygon; the worker, having found the AC in frame k, tracks it
-forward through the frames that arrived meanwhile, and the next ``update`` adopts it in the current
-frame.  Template extraction for the model buffer also runs in the worker.
+- ``init``: the surgeon's AC, on the frame it was drawn on.
+- ``tracking``: the AC is moved into each frame by the step both modes share (softtrack.track:
+  Lucas-Kanade of the trackers -> motion fit -> polygon -> checks). A failed step (too few live
+  trackers, trackers piled on one side, an implausible or folding motion) loses the AC.
+- ``reinit`` (re-finding): no AC is claimed; the model buffer's templates look for it
+  (softtrack.reinit). ``thesis`` re-initializes synchronously in ``update`` (each failed frame
+  waits for it, as in the thesis). ``realtime`` hands it to a background worker
+  (softtrack.reinit_worker): ``update`` returns at once; the worker, having found the AC in frame
+  k, tracks it forward through the frames that arrived meanwhile, and the next ``update`` adopts
+  it in the current frame. Realtime also follows the scene's motion from the last good frame and
+  re-claims the AC where that puts it, when it looks as it did (softtrack.scene_motion).
+
+A frame without usable tissue texture (softtrack.visibility) claims nothing and is not tracked
+into; ``cut()`` says the next frame does not continue the previous one (a time jump).
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import enum
 import functools
-import threading
 import time
 from dataclasses import dataclass
 from typing import Deque, List, Optional, Tuple
@@ -32,35 +38,37 @@ from typing import Deque, List, Optional, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry, motion_model
+from softtrack import geometry
 from softtrack.config import TrackerConfig
-from softtrack.features import detect, make_detector, shi_tomasi_corners
-from softtrack.instruments import (covered_fraction, covered_trackers, instrument_mask, instrument_masks,
-                                  off_instruments, on_mask, tissue_mask)
-from softtrack.model_buffer import ModelBuffer, Template, make_template
+from softtrack.features import detect, make_detector
+from softtrack.instruments import covered_fraction, instrument_masks, tissue_mask
+from softtrack.model_buffer import ModelBuffer, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
-from softtrack.priority import lower_current_thread
 from softtrack.reinit import ReinitOutcome, reinitialize
+from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
+from softtrack.track import Track, advance, corner_points, lk_params, start_track
 from softtrack.visibility import Visibility, judge_visibility
 
-INIT, TRACKING, REINIT = "init", "tracking", "reinit"
 
-#: frames kept for the realtime catch-up after a background re-initialization (10 s at 25 Hz)
-_MAX_LOG = 250
-#: the catch-up strides one logged frame further per this many it is behind (catch_up_stride)
-_CATCHUP_FRAMES_PER_STRIDE = 8
+class Phase(enum.StrEnum):
+    """What the tracker is doing; the value is what TrackResult, the JSONL and ActiveConstraint say."""
+    INIT = "init"  #: the surgeon's AC, on the frame it was drawn on
+    TRACKING = "tracking"  #: the AC moved into this frame by the step
+    REINIT = "reinit"  #: re-finding: no AC claimed
 
 
-def catch_up_stride(backlog: int, max_stride: int) -> int:
-    """How many logged frames one catch-up step advances when ``backlog`` frames are newer than
-    the one the re-found AC has been followed to: 1 while fewer than 8 are (every frame), one more
-    per 8 behind, at most ``max_stride`` (``TrackerConfig.catchup_max_stride``) and never past the
-    newest. A worker that gets a quarter of the tracking thread's frame rate in steps still
-    reaches the newest frame."""
-    if backlog < 1:
-        return 0
-    return max(1, min(max_stride, 1 + backlog // _CATCHUP_FRAMES_PER_STRIDE, backlog))
+INIT, TRACKING, REINIT = Phase.INIT, Phase.TRACKING, Phase.REINIT
+
+#: (phase, event) -> the next phase: every change of phase the tracker makes, and only these
+#: (Tracker._transition carries them out and says what each one starts and ends)
+TRANSITIONS = {
+    **{(phase, "tracked"): TRACKING for phase in (INIT, TRACKING)},
+    (REINIT, "found"): TRACKING,
+    **{(phase, "failed"): REINIT for phase in Phase},
+    **{(phase, "unseen"): REINIT for phase in Phase},
+    **{(phase, "cut"): REINIT for phase in Phase},
+}
 
 
 class FrameError(ValueError):
@@ -116,21 +124,6 @@ def check_frame(frame, expected_size: Optional[Tuple[int, int]] = None) -> None:
                          f"{frame.shape[1]}x{frame.shape[0]}")
 
 
-@dataclass
-class _Track:
-    """The state of one tracking phase: trackers and the reference frame of the homography."""
-    ref_points: np.ndarray  #: (N, 2) float32, trackers in the reference frame
-    ref_polygon: np.ndarray  #: AC in the reference frame
-    points: np.ndarray  #: (N, 2) float32, trackers in the current frame
-    n_started: int  #: trackers at the last (re)start; live / n_started = tracker reliability
-    ref_anchor: np.ndarray  #: mean of the started trackers in the reference frame
-    polygon: np.ndarray  #: AC in the current frame
-    reliability: float
-    h: Optional[np.ndarray] = None  #: homography reference frame -> current frame
-    hops: int = 0  #: re-finds between the surgeon's drawing and this AC
-    #: (M, 2) float32, occluded trackers (an instrument covers them) in the reference frame: they
-    #: neither vote on the motion nor count as lost, and come back where the motion puts them
-    hidden_ref: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
 
 class Tracker:
@@ -140,20 +133,15 @@ class Tracker:
         self._size: Optional[Tuple[int, int]] = None
         self._frame = -1
         self._prev: Optional[Processed] = None
-        self._track: Optional[_Track] = None
+        #: the AC being tracked (in REINIT: none, or for a moment the worker's candidate)
+        self._track: Optional[Track] = None
         self._phase = INIT
         self._last_area = 0.0
         self._reinit_count = 0
         self._force = False
         self._detector = make_detector(self.config)
-        self._lk = dict(winSize=(self.config.lk_window, self.config.lk_window),
-                        maxLevel=self.config.lk_levels - 1,
-                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
-                                  self.config.lk_max_iterations, 0.01))
-        self._lk_back = dict(winSize=(self.config.lk_window, self.config.lk_window),
-                             maxLevel=min(1, self.config.lk_levels - 1), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
-        self._worker: Optional[_Worker] = None
+        self._lk, self._lk_back = lk_params(self.config)
+        self._worker: Optional[ReinitWorker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
         #: (frame, its instrument masks) of the last two frames asked for (_instruments)
@@ -161,9 +149,9 @@ class Tracker:
             collections.deque(maxlen=2)
         #: the drawn AC's size (sqrt of its area, processed px): caps the instrument margins
         self._ac_size: Optional[float] = None
-        #: recent frames of healthy tracking (gray, H reference->frame, track): the appearance the
-        #: scene-motion check compares with, from before an occluder reached the AC
-        self._healthy: Deque[Tuple[np.ndarray, np.ndarray, object]] = collections.deque(maxlen=25)
+        #: recent frames of healthy tracking (gray, H reference->frame, track lineage): the
+        #: appearance the scene-motion check compares with, from before an occluder reached the AC
+        self._healthy: Deque[Tuple[np.ndarray, np.ndarray, int]] = collections.deque(maxlen=25)
         self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: the last frame's softtrack.visibility judgement (None before one; for logs and tests)
@@ -203,10 +191,10 @@ class Tracker:
         self._start_track(features.strongest(self.config.max_trackers).points
                           if len(features) >= self.config.min_trackers else points, poly, 1.0)
         self._prev = p
-        self._phase = INIT
+        self._phase = INIT  # the initial state, not a transition
         self._size, self._frame = size, 0  # only now: a refused init leaves the tracker un-initialized
         if self.config.mode == "realtime":
-            self._worker = _Worker(self.config)
+            self._worker = ReinitWorker(self.config)
         return self._result(t0, claim=True)
 
     def update(self, frame: np.ndarray) -> TrackResult:
@@ -222,9 +210,10 @@ class Tracker:
             self.last_visibility = judge_visibility(p.color, ac, self.config)
             if not self.last_visibility.usable:
                 return self._unseen(t0)
-        if self.config.mode == "realtime":
-            return self._update_realtime(p, t0)
-        return self._update_thesis(p, t0)
+        realtime = self.config.mode == "realtime"
+        if self._phase == REINIT:
+            return self._refinding_realtime(p, t0) if realtime else self._refinding_thesis(p, t0)
+        return self._tracking_realtime(p, t0) if realtime else self._tracking_thesis(p, t0)
 
     def force_reinit(self) -> None:
         """The surgeon's manual switch: the next frame starts a re-initialization."""
@@ -240,16 +229,7 @@ class Tracker:
         not its place."""
         if self._size is None:
             return  # nothing to cut before init()
-        self._force = False
-        self._track = None
-        self._prev = None
-        self._scene = None
-        self._healthy.clear()
-        self._instrument_masks.clear()
-        self._phase = REINIT
-        worker = self._worker
-        if worker is not None:
-            worker.cancel_reinit()
+        self._transition("cut")
 
     def close(self) -> None:
         """Stops the background worker (the tracker can be init()-ed again)."""
@@ -265,7 +245,7 @@ class Tracker:
 
     @property
     def phase(self) -> str:
-        return self._phase
+        return self._phase.value
 
     @property
     def reinit_running(self) -> bool:
@@ -286,16 +266,81 @@ class Tracker:
         """How many of the AC's trackers an instrument covers now (they come back when uncovered)."""
         return 0 if self._track is None else len(self._track.hidden_ref)
 
-    # ------------------------------------------------------------------------------ modes
-    def _update_thesis(self, p: Processed, t0: float) -> TrackResult:
-        if self._phase != REINIT and self._step(p):
-            self._phase = TRACKING
+    # ------------------------------------------------------------------------ the phases
+    def _transition(self, event: str, lost: Optional[Tuple[Track, np.ndarray, Optional[np.ndarray]]] = None) -> None:
+        """The one place the phase changes (TRANSITIONS says which changes there are), and what
+        each event starts and ends:
+
+        - ``tracked`` (INIT/TRACKING -> TRACKING): the step moved the AC into this frame.
+        - ``found`` (REINIT -> TRACKING): ``self._track``, re-found by a re-initialization or by
+          the scene's motion, is the AC from this frame on; the worker's re-initialization and the
+          scene follower end.
+        - ``failed``: the AC is lost (a failed step, or the worker's AC failed at once in the
+          frame it was adopted in). Out of INIT/TRACKING in realtime, the scene follower starts
+          from the last good place (``lost``: the failed track, its last good polygon and
+          homography, in ``self._prev``) and the frames of healthy tracking are forgotten.
+        - ``unseen``: a frame without tissue texture. Out of INIT/TRACKING as ``failed``; in
+          REINIT the running re-initialization is dropped (its catch-up cannot cross the frame).
+        - ``cut``: the next frame does not continue this one: the AC, the previous frame, the
+          scene follower, the frames of healthy tracking and the worker's re-initialization end.
+        """
+        before = self._phase
+        after = TRANSITIONS.get((before, event))
+        if after is None:
+            raise RuntimeError(f"tracker: no transition from {before} on {event!r}")
+        realtime = self.config.mode == "realtime"
+        if event == "found":
+            self._cancel_reinit()
+            self._scene = None
+        elif event in ("failed", "unseen"):
+            if before != REINIT and realtime and lost is not None:
+                track, last_good, last_h = lost
+                self._scene_hops = track.hops + 1
+                if self.config.scene_recovery and last_good is not None and \
+                        self.config.refind_allowed(self._scene_hops):
+                    self._scene = SceneMotion(self._prev.gray, last_good, self.config,
+                                              appearance=self._clean_appearance(track, last_h),
+                                              mask=tissue_mask(self._prev.color, self.config,
+                                                               self._instruments(self._prev)))
+                self._healthy.clear()
+            elif before == REINIT and event == "unseen":
+                self._cancel_reinit()
+            self._track = None
+        elif event == "cut":
+            self._force = False
+            self._track = None
+            self._prev = None
+            self._scene = None
+            self._healthy.clear()
+            self._instrument_masks.clear()
+            self._cancel_reinit()
+        self._phase = after
+
+    def _cancel_reinit(self) -> None:
+        worker = self._worker  # close() from another thread (a node shutting down) may clear it
+        if worker is not None:
+            worker.cancel_reinit()
+
+    @staticmethod
+    def _lost(track: Optional[Track]):
+        """What the ``failed``/``unseen`` transitions need of the track being lost, taken before the
+        frame's step: the track, its last good polygon and homography."""
+        if track is None:
+            return None
+        return track, track.polygon.copy(), None if track.h is None else track.h.copy()
+
+    # ---------------------------------------------------------------------- thesis mode
+    def _tracking_thesis(self, p: Processed, t0: float) -> TrackResult:
+        if self._step(p):
+            self._transition("tracked")
             self._maybe_offer_template(p, synchronous=True)
             self._prev = p
             return self._result(t0, claim=True)
-        # failure or re-initialization pending: re-initialize on this very frame (blocking)
-        self._phase = REINIT
-        self._track = None
+        self._transition("failed")
+        return self._refinding_thesis(p, t0)
+
+    def _refinding_thesis(self, p: Processed, t0: float) -> TrackResult:
+        """Re-initializes on this very frame (blocking)."""
         features = detect(self._detector, feature_image(p, self.config), None,
                           self.config.max_frame_features)
         outcome = reinitialize(p, features, self.buffer.templates(), self._last_area, self.config)
@@ -304,71 +349,75 @@ class Tracker:
         self._record(outcome)
         self._prev = p
         if outcome.accepted:
-            self._adopt(outcome, p)
+            self._reinit_count += 1
+            self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops)
+            self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
+                                                   "reinit", self.config, outcome.reliability, outcome.hops,
+                                                   gray=p.gray))
+            self._transition("found")
             return self._result(t0, claim=True)
         return self._result(t0, claim=False)
 
-    def _update_realtime(self, p: Processed, t0: float) -> TrackResult:
-        if self._worker is None:  # closed (e.g. at shutdown) and used again
-            self._worker = _Worker(self.config)
-        w = self._worker
-        if self._phase == REINIT:
-            w.log_frame(self._frame, p.gray)
-            done = w.take_reinit()
-            if done is not None:
-                outcome, track, frame_at, gray_at = done
-                if outcome.accepted and not self._size_consistent(track.polygon):
-                    outcome = ReinitOutcome(None, outcome.reliability, self._size_refusal(track.polygon),
-                                            cluster_points=outcome.cluster_points, ms=outcome.ms,
-                                            frame=outcome.frame)
-                self._record(outcome)
-                if outcome.accepted:
-                    # bring the worker's AC (tracked up to frame_at) forward to this frame
-                    self._track = track
-                    self._prev = Processed(color=p.color, gray=gray_at)
-                    self._reinit_count += 1
-                    self.buffer.offer_reinit(outcome.template)
-                    w.clear_log()
-                    if frame_at == self._frame or self._step(p):
-                        return self._resume(p, t0)
-                    self._track = None
-            if self._recover_from_scene(p):
-                return self._resume(p, t0)
-            # still re-initializing (or the adopted AC failed at once): newest frame wins
-            if not w.reinit_busy():
-                self._submit_reinit(p)
-            self._prev = p
-            return self._result(t0, claim=False)
-
+    # -------------------------------------------------------------------- realtime mode
+    def _tracking_realtime(self, p: Processed, t0: float) -> TrackResult:
+        w = self._ensure_worker()
         for template, live in w.take_templates():
             self.buffer.offer_tracking(template, live)
-        track = self._track
-        last_good = track.polygon.copy() if track is not None else None
-        last_h = track.h.copy() if track is not None and track.h is not None else None
+        lost = self._lost(self._track)
         if self._step(p):
-            self._phase = TRACKING
+            self._transition("tracked")
             self._maybe_offer_template(p, synchronous=False)
+            track = self._track
             if track.h is not None and len(track.points) >= self.config.buffer_features_live * track.n_started:
-                self._healthy.append((p.gray, track.h, track))
+                self._healthy.append((p.gray, track.h, track.lineage))
             self._prev = p
             return self._result(t0, claim=True)
-        self._lose_track(track, last_good, last_h)
+        self._transition("failed", lost)
         self._submit_reinit(p)
         self._prev = p
         return self._result(t0, claim=False)
 
-    def _lose_track(self, track, last_good, last_h) -> None:
-        """Realtime: the AC ``track`` (last seen at ``last_good`` in ``self._prev``, by ``last_h``
-        from its reference frame) is lost; the scene's motion is followed from that frame on."""
-        self._phase = REINIT
-        self._track = None
-        self._scene_hops = track.hops + 1 if track is not None else 1
-        if self.config.scene_recovery and last_good is not None and self.config.refind_allowed(self._scene_hops):
-            self._scene = SceneMotion(self._prev.gray, last_good, self.config,
-                                      appearance=self._clean_appearance(track, last_h),
-                                      mask=tissue_mask(self._prev.color, self.config,
-                                                       self._instruments(self._prev)))
-        self._healthy.clear()
+    def _refinding_realtime(self, p: Processed, t0: float) -> TrackResult:
+        """Adopts the worker's AC when it has one (brought forward to this frame), else re-claims
+        it by the scene's motion, else keeps the worker busy on the newest frame."""
+        w = self._ensure_worker()
+        w.log_frame(self._frame, p.gray)
+        done = w.take_reinit()
+        if done is not None:
+            outcome, track, frame_at, gray_at = done
+            if outcome.accepted and not self._size_consistent(track.polygon):
+                outcome = ReinitOutcome(None, outcome.reliability, self._size_refusal(track.polygon),
+                                        cluster_points=outcome.cluster_points, ms=outcome.ms,
+                                        frame=outcome.frame)
+            self._record(outcome)
+            if outcome.accepted:
+                # the worker's AC (tracked up to frame_at) is brought forward to this frame
+                self._track = track
+                self._prev = Processed(color=p.color, gray=gray_at)
+                self._reinit_count += 1
+                self.buffer.offer_reinit(outcome.template)
+                w.clear_log()
+                if frame_at == self._frame or self._step(p):
+                    return self._found(p, t0)
+                self._transition("failed")  # the adopted AC failed at once
+        if self._recover_from_scene(p):
+            return self._found(p, t0)
+        # still re-initializing (or the adopted AC failed at once): newest frame wins
+        if not w.reinit_busy():
+            self._submit_reinit(p)
+        self._prev = p
+        return self._result(t0, claim=False)
+
+    def _found(self, p: Processed, t0: float) -> TrackResult:
+        """Back to tracking on this frame after a re-initialization or a scene recovery."""
+        self._transition("found")
+        self._prev = p
+        return self._result(t0, claim=True)
+
+    def _ensure_worker(self) -> ReinitWorker:
+        if self._worker is None:  # closed (e.g. at shutdown) and used again
+            self._worker = ReinitWorker(self.config)
+        return self._worker
 
     def _unseen(self, t0: float) -> TrackResult:
         """A frame without usable tissue texture (softtrack.visibility), taken as a black-out: no AC
@@ -377,37 +426,22 @@ class Tracker:
         re-initialization is dropped (its catch-up cannot cross this frame). When texture returns
         the AC is found again as after any black-out: by the scene's motion from the last good
         frame, whose appearance it must match (realtime), or by re-initialization."""
-        if self._phase != REINIT:
-            track = self._track
-            if self.config.mode == "realtime" and track is not None and self._prev is not None:
-                self._lose_track(track, track.polygon.copy(), None if track.h is None else track.h.copy())
-            self._phase, self._track = REINIT, None
-        elif self._worker is not None:
-            self._worker.cancel_reinit()
+        lost = self._lost(self._track) if self._prev is not None else None
+        self._transition("unseen", lost)
         return self._result(t0, claim=False)
 
-    def _clean_appearance(self, track, last_h):
+    def _clean_appearance(self, track: Track, last_h):
         """The oldest healthy frame of the failed track (up to a second back) and the homography
         from it to the last good frame; None when there is none."""
         if last_h is None:
             return None
-        for gray, h_ref_to_clean, owner in self._healthy:
-            if owner is track:
+        for gray, h_ref_to_clean, lineage in self._healthy:
+            if lineage == track.lineage:
                 try:
                     return gray, last_h @ np.linalg.inv(h_ref_to_clean)
                 except np.linalg.LinAlgError:
                     return None
         return None
-
-    def _resume(self, p: Processed, t0: float) -> TrackResult:
-        """Back to tracking on this frame after a re-initialization or a scene recovery."""
-        worker = self._worker  # close() from another thread (a node shutting down) may clear it
-        if worker is not None:
-            worker.cancel_reinit()
-        self._scene = None
-        self._phase = TRACKING
-        self._prev = p
-        return self._result(t0, claim=True)
 
     def _recover_from_scene(self, p: Processed) -> bool:
         """Re-claims the AC where the scene's motion puts it, when it looks as it did (realtime)."""
@@ -432,6 +466,7 @@ class Tracker:
         self.scene_recoveries += 1
         return True
 
+    # ------------------------------------------------------------------------ shared parts
     def _instruments(self, p: Processed, covering: bool = False) -> Optional[np.ndarray]:
         """The instrument mask of ``p`` (softtrack.instruments.instrument_masks: with the margin no
         tracker starts in, or the narrower one that covers trackers), made once per frame; None
@@ -445,7 +480,7 @@ class Tracker:
         self._instrument_masks.append((p, masks))
         return masks[0 if covering else 1]
 
-    def _occluded_fraction(self, tr: _Track) -> Optional[float]:
+    def _occluded_fraction(self, tr: Track) -> Optional[float]:
         """The share of ``tr``'s AC the instruments cover in the current frame (``self._prev`` once
         a frame is done); None when instrument_masking is off."""
         mask = self._instruments(self._prev, covering=True) if self._prev is not None else None
@@ -469,139 +504,24 @@ class Tracker:
         return (f"refused: {geometry.polygon_area(polygon) / self._drawn_area():.2f}x the area the AC was "
                 f"drawn with (bound {self.config.reacquire_max_area_change}x)")
 
-    # ---------------------------------------------------------------------------- tracking
     def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float,
                      hops: int = 0) -> None:
-        pts = np.asarray(points, np.float32).reshape(-1, 2)
-        if len(pts) > self.config.max_trackers:
-            pts = pts[:self.config.max_trackers]
-        self._track = _Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(),
-                             n_started=len(pts), ref_anchor=pts.mean(axis=0), polygon=polygon.copy(),
-                             reliability=reliability, hops=hops)
+        self._track = start_track(points, polygon, reliability, self.config.max_trackers, hops)
         self._last_area = geometry.polygon_area(polygon)
 
     def _step(self, p: Processed) -> bool:
-        """One Lucas-Kanade + homography step from the previous frame; False on tracking failure."""
-        tr, cfg = self._track, self.config
-        if tr is None or self._force:
+        """The AC one frame on (softtrack.track.advance, from the previous frame); False on a
+        tracking failure or when a re-initialization was asked for (force_reinit)."""
+        if self._track is None or self._force:
             self._force = False
             return False
-        prev_pts = tr.points.reshape(-1, 1, 2)
-        nxt, status, _ = cv2.calcOpticalFlowPyrLK(self._prev.gray, p.gray, prev_pts, None, **self._lk)
-        alive = status.reshape(-1) == 1
-        if cfg.lk_fb_threshold > 0 and alive.any():
-            # the backward pass starts where the point was: it only has to confirm, not to search,
-            # so a shallow pyramid does (a third of the forward pass's cost)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(p.gray, self._prev.gray, nxt, prev_pts.copy(),
-                                                    **self._lk_back)
-            fb = np.linalg.norm(back.reshape(-1, 2) - prev_pts.reshape(-1, 2), axis=1)
-            alive &= (st2.reshape(-1) == 1) & (fb < cfg.lk_fb_threshold)
-        nxt = nxt.reshape(-1, 2)
-        w, hgt = p.size
-        instruments = self._instruments(p)
-        if instruments is not None:
-            # lost near an instrument now or in the frame before: LK lost it to the instrument
-            near = cv2.bitwise_or(instruments, self._instruments(self._prev))
-            covered = covered_trackers(self._instruments(p, covering=True), near, tr.points, nxt, alive,
-                                       cfg.lk_window)
-            if covered.any():  # occluded, not lost: kept aside by their reference positions
-                tr.hidden_ref = np.vstack([tr.hidden_ref, tr.ref_points[covered]])
-                seen = ~covered
-                tr.points, tr.ref_points, nxt, alive = tr.points[seen], tr.ref_points[seen], nxt[seen], alive[seen]
-                if alive.any():  # the pile-up test restarts from the trackers still seen
-                    tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
-        if cfg.exits_are_not_losses:
-            # a tracker that was near the border and is gone, or has moved outside, left the view
-            margin = cfg.lk_window / 2.0
-            old = tr.points
-            near = (old[:, 0] < margin) | (old[:, 1] < margin) | (old[:, 0] > w - 1 - margin) | (
-                old[:, 1] > hgt - 1 - margin)
-            outside = (nxt[:, 0] < 0) | (nxt[:, 1] < 0) | (nxt[:, 0] > w - 1) | (nxt[:, 1] > hgt - 1)
-            exited = (near & ~alive) | outside
-            alive &= ~outside
-            if exited.any():
-                tr.n_started = max(int(alive.sum()), tr.n_started - int(exited.sum()))
-                if alive.any():  # the pile-up test restarts from the trackers still in view
-                    tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
-        tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
-        live = len(tr.points)
-        if live < max(cfg.min_trackers, cfg.min_homography_points) or \
-                live < cfg.min_live_fraction * (tr.n_started - len(tr.hidden_ref)) or \
-                live < cfg.min_visible_fraction * tr.n_started:  # most of the AC is covered
+        instruments = self._instruments if self.config.instrument_masking else None
+        moved, _why = advance(self._track, self._prev, p, self.config, self._lk, self._lk_back, instruments)
+        if moved is None:
             return False
-        motion = motion_model.fit(tr.ref_points, tr.points, cfg)
-        if motion is None or not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, cfg.max_area_change):
-            return False
-        polygon = motion.move_polygon(tr.ref_polygon)
-        if not motion_model.is_fold_free(motion, tr.ref_polygon, polygon):
-            return False  # a folded or self-intersecting AC is never claimed
-        area = geometry.polygon_area(polygon)
-        # trackers piled on one side: their mean has left where the started trackers' mean went
-        anchor = motion.apply(tr.ref_anchor[None])[0]
-        delta = cfg.delta_area_factor * np.sqrt(area) + cfg.delta_frame_factor * np.hypot(w, hgt)
-        if np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta:
-            return False
-        tr.polygon, tr.h = polygon, motion.h
-        self._last_area = area
-        if len(tr.hidden_ref):
-            # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
-            self._uncover(tr, lambda q: geometry.transform_points(motion.h, q), instruments, p.size)
-        if cfg.replenish_fraction > 0 and live < cfg.replenish_fraction * tr.n_started:
-            self._replenish(p, motion)
+        self._track = moved
+        self._last_area = geometry.polygon_area(moved.polygon)
         return True
-
-    def _replenish(self, p: Processed, motion: motion_model.Motion) -> None:
-        """Adds corner trackers inside the current AC; their reference positions by the inverse
-        of the fitted motion."""
-        tr, cfg = self._track, self.config
-        mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, cfg,
-                                                                              self._instruments(p))
-        for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
-            cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
-        # occluded trackers keep their places: they come back when the instrument has gone
-        want = max(0, min(cfg.max_trackers, tr.n_started) - len(tr.points) - len(tr.hidden_ref))
-        if want < 4:
-            return
-        corners = corner_points(p.gray, mask, want)
-        if len(corners) == 0:
-            return
-        try:
-            ref = motion.inverse(corners).astype(np.float32)
-        except np.linalg.LinAlgError:
-            return
-        tr.points = np.vstack([tr.points, corners])
-        tr.ref_points = np.vstack([tr.ref_points, ref])
-        tr.n_started = len(tr.points) + len(tr.hidden_ref)
-        tr.ref_anchor = tr.ref_points.mean(axis=0)
-
-    def _uncover(self, tr: _Track, to_current, instruments: np.ndarray, size: Tuple[int, int]) -> None:
-        """Brings back the occluded trackers the instruments no longer cover, where the motion of
-        the seen ones (``to_current``: reference frame -> this frame) puts them: as a replenished
-        tracker, placed by the fitted motion. Those it puts outside the view have left it (no longer
-        started)."""
-        pos = to_current(tr.hidden_ref).astype(np.float32)
-        w, hgt = size
-        margin = self.config.lk_window / 2.0
-        inside = (pos[:, 0] >= margin) & (pos[:, 1] >= margin) & (pos[:, 0] <= w - 1 - margin) & (
-            pos[:, 1] <= hgt - 1 - margin)
-        back = inside & ~on_mask(instruments, pos)
-        gone = ~np.isfinite(pos).all(axis=1) | ((pos[:, 0] < 0) | (pos[:, 1] < 0) | (pos[:, 0] > w - 1) | (
-            pos[:, 1] > hgt - 1))
-        if back.any():
-            tr.points = np.vstack([tr.points, pos[back]])
-            tr.ref_points = np.vstack([tr.ref_points, tr.hidden_ref[back]])
-            tr.ref_anchor = tr.ref_points.mean(axis=0)
-        tr.n_started -= int((gone & ~back).sum())
-        tr.hidden_ref = tr.hidden_ref[~back & ~gone]
-
-    def _adopt(self, outcome: ReinitOutcome, p: Processed) -> None:
-        """Thesis mode: the re-initialized AC becomes the tracked one, and enters the buffer."""
-        self._reinit_count += 1
-        self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops)
-        self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
-                                               "reinit", self.config, outcome.reliability, outcome.hops,
-                                               gray=p.gray))
-        self._phase = TRACKING
 
     def _record(self, outcome: ReinitOutcome) -> None:
         self.last_reinit = outcome
@@ -644,7 +564,7 @@ class Tracker:
         occluded = self._occluded_fraction(tr) if has else None
         return TrackResult(
             polygon=tr.polygon / s if has else None,
-            phase=self._phase,
+            phase=self._phase.value,
             reliability=tr.reliability if has else None,
             tracker_reliability=(len(tr.points) / max(1, tr.n_started)) if has else None,
             trackers=len(tr.points) if tr is not None else 0,
@@ -654,208 +574,6 @@ class Tracker:
             refind_hops=tr.hops if has else None,
             occluded_fraction=occluded,
         )
-
-
-def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
-    """Shi-Tomasi corners inside ``mask``: trackers where edge features are scarce."""
-    return shi_tomasi_corners(gray, n, 5, mask)
-
-
-def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
-                        config: TrackerConfig, hops: int = 0) -> Optional[Template]:
-    """A tracking frame's template: the features inside the AC (``hops`` re-finds from the drawing)."""
-    # an instrument's features would match the instrument wherever it is later
-    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(
-        p.color, config, ac_size=np.sqrt(geometry.polygon_area(polygon)))
-    features = detect(detector, feature_image(p, config), inside, config.max_template_features)
-    if len(features) < config.min_trackers:
-        return None
-    return make_template(features, polygon, frame, "tracking", config, hops=hops, gray=p.gray)
-
-
-def trackers_off_instruments(outcome: ReinitOutcome, color: np.ndarray, config: TrackerConfig,
-                             instruments: Optional[np.ndarray] = None) -> ReinitOutcome:
-    """An accepted re-initialization's trackers and template features without those on an
-    instrument (``instruments``: the mask of ``color`` when already made); refused when too few
-    remain to track. Unchanged when instrument_masking is off."""
-    if not outcome.accepted or not config.instrument_masking:
-        return outcome
-    if instruments is None:  # margins capped by the size of the AC found
-        instruments = instrument_mask(color, config, np.sqrt(geometry.polygon_area(outcome.polygon)))
-    kept = off_instruments(outcome.tracker_features, instruments)
-    if len(kept) < max(config.min_trackers, config.min_homography_points):
-        return ReinitOutcome(None, outcome.reliability, f"refused: {len(kept)} trackers off the instruments",
-                             cluster_points=outcome.cluster_points, hops=outcome.hops)
-    return dataclasses.replace(outcome, tracker_points=kept.points, tracker_features=kept)
-
-
-class _Worker:
-    """The realtime mode's background thread: re-initialization and template extraction.
-
-    Work is handed over as "latest wins" slots (a stale request is replaced, never queued), and
-    results are picked up by the tracker's thread, which alone mutates the model buffer.
-    """
-
-    def __init__(self, config: TrackerConfig):
-        self.config = config
-        self._cv = threading.Condition()
-        self._reinit_job = None
-        self._template_job = None
-        self._reinit_running = False
-        self._reinit_done = None
-        self._generation = 0  # results of an older generation are stale
-        self._templates_done = []
-        self._log: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=_MAX_LOG)
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="softtrack-reinit", daemon=True)
-        self._thread.start()
-
-    # -- called from the tracker's thread
-    def submit_reinit(self, frame, p, templates, area):
-        with self._cv:
-            self._log.clear()
-            self._log.append((frame, p.gray))
-            self._generation += 1
-            self._reinit_job = (frame, p, list(templates), area, self._generation)
-            self._reinit_running = True
-            self._cv.notify()
-
-    def cancel_reinit(self):
-        """Drops the pending and the running re-initialization (the AC was found otherwise)."""
-        with self._cv:
-            self._generation += 1
-            self._reinit_job = None
-            self._reinit_done = None
-            self._reinit_running = False
-            self._log.clear()
-
-    def submit_template(self, frame, p, polygon, live, hops):
-        with self._cv:
-            self._template_job = (frame, p, polygon, live, hops)
-            self._cv.notify()
-
-    def log_frame(self, frame, gray):
-        with self._cv:
-            self._log.append((frame, gray))
-
-    def clear_log(self):
-        with self._cv:
-            self._log.clear()
-
-    def reinit_busy(self) -> bool:
-        with self._cv:
-            return self._reinit_running
-
-    def take_reinit(self):
-        with self._cv:
-            done, self._reinit_done = self._reinit_done, None
-            return done
-
-    def take_templates(self):
-        with self._cv:
-            done, self._templates_done = self._templates_done, []
-            return done
-
-    def stop(self):
-        with self._cv:
-            self._stopped = True
-            self._cv.notify()
-        self._thread.join(timeout=5.0)
-
-    # -- the worker thread
-    def _run(self):
-        cfg = self.config
-        # scikit-learn (DBSCAN) is imported here, in the background, rather than by whoever imports
-        # softtrack (a node would start ~2 s later) or by the first re-initialization (late by as much)
-        import sklearn.cluster  # noqa: F401
-        if cfg.worker_nice > 0:
-            lower_current_thread(cfg.worker_nice)
-        detector = make_detector(cfg)
-        lk = dict(winSize=(cfg.lk_window, cfg.lk_window), maxLevel=cfg.lk_levels - 1,
-                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.lk_max_iterations, 0.01))
-        while True:
-            with self._cv:
-                while not self._stopped and self._reinit_job is None and self._template_job is None:
-                    self._cv.wait()
-                if self._stopped:
-                    return
-                if self._reinit_job is not None:
-                    job, kind = self._reinit_job, "reinit"
-                    self._reinit_job = None
-                else:
-                    job, kind = self._template_job, "template"
-                    self._template_job = None
-            try:
-                if kind == "reinit":
-                    self._do_reinit(job, detector, lk)
-                else:
-                    frame, p, polygon, live, hops = job
-                    t = template_from_frame(detector, p, polygon, frame, cfg, hops)
-                    if t is not None:
-                        with self._cv:
-                            self._templates_done.append((t, live))
-            except Exception as exc:  # a worker must never die silently: report as a failed reinit
-                if kind == "reinit" and job[-1] == self._generation:
-                    with self._cv:
-                        self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
-                        self._reinit_running = self._reinit_job is not None
-
-    def _catch_up(self, track, frame_at, gray_at, generation, lk):
-        """Follows ``track``'s points from logged frame ``frame_at`` (image ``gray_at``) to the
-        newest logged frame, in strides of catch_up_stride; stops early when a newer job or a cancel
-        supersedes it. Returns (track, or None when it could not be followed; the frame and image
-        it reached; the LK steps taken; why it could not be followed, or "")."""
-        cfg = self.config
-        steps = 0
-        while True:
-            with self._cv:
-                newer = [(i, g) for i, g in self._log if i > frame_at]
-                if not newer or self._reinit_job is not None or generation != self._generation:
-                    return track, frame_at, gray_at, steps, ""
-            if newer[0][0] > frame_at + 1:  # the log is bounded: the frames in between are gone
-                return None, frame_at, gray_at, steps, "fell behind the frame log while catching up"
-            i, g = newer[catch_up_stride(len(newer), cfg.catchup_max_stride) - 1]
-            nxt, st, _ = cv2.calcOpticalFlowPyrLK(gray_at, g, track.points.reshape(-1, 1, 2), None, **lk)
-            steps += 1
-            ok = st.reshape(-1) == 1
-            track.points, track.ref_points = nxt.reshape(-1, 2)[ok], track.ref_points[ok]
-            frame_at, gray_at = i, g
-            if len(track.points) < cfg.min_homography_points:
-                return None, frame_at, gray_at, steps, "lost while catching up"
-
-    def _do_reinit(self, job, detector, lk):
-        t0 = time.perf_counter()
-        frame, p, templates, area, generation = job
-        cfg = self.config
-        features = detect(detector, feature_image(p, cfg), None, cfg.max_frame_features)
-        outcome = trackers_off_instruments(reinitialize(p, features, templates, area, cfg), p.color, cfg)
-        track, frame_at, gray_at = None, frame, p.gray
-        if outcome.accepted:
-            outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,
-                                             "reinit", cfg, outcome.reliability, outcome.hops, gray=p.gray)
-            pts = outcome.tracker_points.astype(np.float32)[:cfg.max_trackers]
-            track = _Track(ref_points=pts.copy(), ref_polygon=outcome.polygon.copy(), points=pts.copy(),
-                           n_started=len(pts), ref_anchor=pts.mean(axis=0),
-                           polygon=outcome.polygon.copy(), reliability=outcome.reliability,
-                           hops=outcome.hops)
-            track, frame_at, gray_at, _, why = self._catch_up(track, frame_at, gray_at, generation, lk)
-            if track is None:
-                outcome = ReinitOutcome(None, outcome.reliability, why)
-            else:
-                motion = motion_model.fit(track.ref_points, track.points, cfg)
-                polygon = None if motion is None else motion.move_polygon(track.ref_polygon)
-                if motion is None:
-                    outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up homography failed"), None
-                elif not motion_model.is_fold_free(motion, track.ref_polygon, polygon):
-                    outcome, track = ReinitOutcome(None, outcome.reliability, "catch-up motion folds the AC"), None
-                else:
-                    track.polygon = polygon
-        outcome.ms, outcome.frame = (time.perf_counter() - t0) * 1000.0, frame
-        with self._cv:
-            # a newer request, or a cancel, supersedes this result
-            if self._reinit_job is None and generation == self._generation:
-                self._reinit_done = (outcome, track, frame_at, gray_at)
-                self._reinit_running = False
 
 
 def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: float = 10.0) -> float:

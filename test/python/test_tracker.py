@@ -8,7 +8,8 @@ import pytest
 from softtrack import reinit
 from softtrack.config import TrackerConfig
 from softtrack.geometry import polygon_area, polygon_centroid, polygon_jaccard, polygon_mask
-from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker, catch_up_stride
+from softtrack.reinit_worker import catch_up_stride
+from softtrack.tracker import INIT, REINIT, TRACKING, FrameError, Tracker
 
 
 def run(seq, mode, pace=0.0, **overrides):
@@ -410,7 +411,8 @@ def _catch_up_through(seq, max_stride, log):
     """A worker's catch-up of the frame-0 AC's corners through the logged frames ``log``."""
     import cv2
     from softtrack.preprocess import preprocess
-    from softtrack.tracker import _Track, _Worker
+    from softtrack.reinit_worker import ReinitWorker as _Worker
+    from softtrack.track import Track as _Track
 
     cfg = TrackerConfig.preset("realtime", catchup_max_stride=max_stride)
     grays = {k: preprocess(seq.frames[k], cfg).gray for k in [0, *log]}

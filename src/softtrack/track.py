@@ -1,0 +1,241 @@
+"""One tracked AC, and the per-frame step that both modes share.
+
+A :class:`Track` is the AC between two (re-)initializations: its trackers in the reference frame
+(where the AC was defined or re-found) and in the current one, the polygon, the last motion.
+:func:`advance` moves it into the next frame as a pipeline of small stages:
+
+    follow the trackers (pyramidal Lucas-Kanade, forward-backward check)
+    -> set aside the trackers an instrument covers (occluded, not lost) and those that left the view
+    -> enough trackers left?
+    -> fit the motion (softtrack.motion_model) and move the polygon
+    -> checks: a plausible warp, no fold, trackers not piled on one side
+    -> bring back the trackers no instrument covers any more; replenish a thinned set
+
+It never changes the track it is given: it returns the next one, or None and the reason. The
+thesis mode and the realtime mode both track with it (softtrack.tracker).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+from typing import Callable, Optional, Tuple
+
+import cv2
+import numpy as np
+
+from softtrack import geometry, motion_model
+from softtrack.config import TrackerConfig
+from softtrack.features import shi_tomasi_corners
+from softtrack.instruments import covered_trackers, on_mask, tissue_mask
+from softtrack.preprocess import Processed
+
+#: a frame's instrument mask, made once per frame by the caller: ``instruments(p)`` the wide one no
+#: tracker starts in, ``instruments(p, covering=True)`` the narrower one that covers trackers
+InstrumentsOf = Callable[..., np.ndarray]
+
+_lineages = itertools.count()
+
+
+@dataclass
+class Track:
+    """The state of one tracking phase: trackers and the reference frame of the motion."""
+    ref_points: np.ndarray  #: (N, 2) float32, trackers in the reference frame
+    ref_polygon: np.ndarray  #: AC in the reference frame
+    points: np.ndarray  #: (N, 2) float32, trackers in the current frame
+    n_started: int  #: trackers at the last (re)start; live / n_started = tracker reliability
+    ref_anchor: np.ndarray  #: mean of the started trackers in the reference frame
+    polygon: np.ndarray  #: AC in the current frame
+    reliability: float
+    h: Optional[np.ndarray] = None  #: homography reference frame -> current frame
+    hops: int = 0  #: re-finds between the surgeon's drawing and this AC
+    #: (M, 2) float32, occluded trackers (an instrument covers them) in the reference frame: they
+    #: neither vote on the motion nor count as lost, and come back where the motion puts them
+    hidden_ref: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    #: the same for every frame of one track (advance() returns copies): which track a kept frame
+    #: of healthy tracking belongs to
+    lineage: int = dataclasses.field(default_factory=lambda: next(_lineages))
+
+
+def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max_trackers: int,
+                hops: int = 0) -> Track:
+    """A new track of at most ``max_trackers`` of ``points`` around ``polygon`` (its reference
+    frame is the current one)."""
+    pts = np.asarray(points, np.float32).reshape(-1, 2)
+    if len(pts) > max_trackers:
+        pts = pts[:max_trackers]
+    return Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(), n_started=len(pts),
+                 ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=reliability, hops=hops)
+
+
+def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
+    """Shi-Tomasi corners inside ``mask``: trackers where edge features are scarce."""
+    return shi_tomasi_corners(gray, n, 5, mask)
+
+
+def lk_params(config: TrackerConfig) -> Tuple[dict, dict]:
+    """The Lucas-Kanade parameters of the forward pass and of the backward (confirming) pass."""
+    forward = dict(winSize=(config.lk_window, config.lk_window), maxLevel=config.lk_levels - 1,
+                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.lk_max_iterations, 0.01))
+    backward = dict(winSize=(config.lk_window, config.lk_window), maxLevel=min(1, config.lk_levels - 1),
+                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
+    return forward, backward
+
+
+# ------------------------------------------------------------------------------------ stages
+def follow_points(prev_gray: np.ndarray, gray: np.ndarray, points: np.ndarray, lk: dict, lk_back: dict,
+                  fb_threshold: float) -> Tuple[np.ndarray, np.ndarray]:
+    """(N, 2) positions of ``points`` in ``gray`` and whether each was followed: pyramidal LK, and
+    when ``fb_threshold`` > 0 a backward pass that must land within it of where the point was."""
+    prev_pts = points.reshape(-1, 1, 2)
+    nxt, status, _ = cv2.calcOpticalFlowPyrLK(prev_gray, gray, prev_pts, None, **lk)
+    alive = status.reshape(-1) == 1
+    if fb_threshold > 0 and alive.any():
+        # the backward pass starts where the point was: it only has to confirm, not to search,
+        # so a shallow pyramid does (a third of the forward pass's cost)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev_gray, nxt, prev_pts.copy(), **lk_back)
+        fb = np.linalg.norm(back.reshape(-1, 2) - prev_pts.reshape(-1, 2), axis=1)
+        alive &= (st2.reshape(-1) == 1) & (fb < fb_threshold)
+    return nxt.reshape(-1, 2), alive
+
+
+def set_aside_covered(tr: Track, nxt: np.ndarray, alive: np.ndarray, covered: np.ndarray):
+    """Moves the ``covered`` trackers (an instrument is over them) to ``tr.hidden_ref``, by their
+    reference positions; returns ``nxt`` and ``alive`` of the others."""
+    if not covered.any():
+        return nxt, alive
+    tr.hidden_ref = np.vstack([tr.hidden_ref, tr.ref_points[covered]])
+    seen = ~covered
+    tr.points, tr.ref_points, nxt, alive = tr.points[seen], tr.ref_points[seen], nxt[seen], alive[seen]
+    if alive.any():  # the pile-up test restarts from the trackers still seen
+        tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
+    return nxt, alive
+
+
+def drop_exits(tr: Track, nxt: np.ndarray, alive: np.ndarray, size: Tuple[int, int], margin: float) -> np.ndarray:
+    """``alive`` without the trackers that left the view (near the border and gone, or moved
+    outside); they are no longer counted as started, so leaving is not losing."""
+    w, hgt = size
+    old = tr.points
+    near = (old[:, 0] < margin) | (old[:, 1] < margin) | (old[:, 0] > w - 1 - margin) | (
+        old[:, 1] > hgt - 1 - margin)
+    outside = (nxt[:, 0] < 0) | (nxt[:, 1] < 0) | (nxt[:, 0] > w - 1) | (nxt[:, 1] > hgt - 1)
+    exited = (near & ~alive) | outside
+    alive = alive & ~outside
+    if exited.any():
+        tr.n_started = max(int(alive.sum()), tr.n_started - int(exited.sum()))
+        if alive.any():  # the pile-up test restarts from the trackers still in view
+            tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
+    return alive
+
+
+def too_few_trackers(tr: Track, config: TrackerConfig) -> bool:
+    """Tracking failure by count: too few live trackers for a motion, too small a share of the
+    started ones alive (the occluded ones not counted against it), or most of the AC covered."""
+    live = len(tr.points)
+    return (live < max(config.min_trackers, config.min_homography_points)
+            or live < config.min_live_fraction * (tr.n_started - len(tr.hidden_ref))
+            or live < config.min_visible_fraction * tr.n_started)
+
+
+def fit_and_move(tr: Track, config: TrackerConfig):
+    """(motion, polygon): the motion from the reference trackers to the current ones and the AC it
+    moves; (None, reason) when there is none, its homography is implausible or the AC folds."""
+    motion = motion_model.fit(tr.ref_points, tr.points, config)
+    if motion is None:
+        return None, "no motion fits the trackers"
+    if not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, config.max_area_change):
+        return None, "implausible warp"
+    polygon = motion.move_polygon(tr.ref_polygon)
+    if not motion_model.is_fold_free(motion, tr.ref_polygon, polygon):
+        return None, "the AC folds"  # a folded or self-intersecting AC is never claimed
+    return motion, polygon
+
+
+def piled_up(tr: Track, motion, polygon: np.ndarray, size: Tuple[int, int], config: TrackerConfig) -> bool:
+    """Trackers piled on one side: their mean has left where the started trackers' mean went."""
+    w, hgt = size
+    anchor = motion.apply(tr.ref_anchor[None])[0]
+    delta = config.delta_area_factor * np.sqrt(geometry.polygon_area(polygon)) + \
+        config.delta_frame_factor * np.hypot(w, hgt)
+    return bool(np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta)
+
+
+def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int], margin: float) -> None:
+    """Brings back the occluded trackers the instruments no longer cover, where the motion of
+    the seen ones (``to_current``: reference frame -> this frame) puts them: as a replenished
+    tracker, placed by the fitted motion. Those it puts outside the view have left it (no longer
+    started)."""
+    pos = to_current(tr.hidden_ref).astype(np.float32)
+    w, hgt = size
+    inside = (pos[:, 0] >= margin) & (pos[:, 1] >= margin) & (pos[:, 0] <= w - 1 - margin) & (
+        pos[:, 1] <= hgt - 1 - margin)
+    back = inside & ~on_mask(instruments, pos)
+    gone = ~np.isfinite(pos).all(axis=1) | ((pos[:, 0] < 0) | (pos[:, 1] < 0) | (pos[:, 0] > w - 1) | (
+        pos[:, 1] > hgt - 1))
+    if back.any():
+        tr.points = np.vstack([tr.points, pos[back]])
+        tr.ref_points = np.vstack([tr.ref_points, tr.hidden_ref[back]])
+        tr.ref_anchor = tr.ref_points.mean(axis=0)
+    tr.n_started -= int((gone & ~back).sum())
+    tr.hidden_ref = tr.hidden_ref[~back & ~gone]
+
+
+def replenish(tr: Track, p: Processed, motion, config: TrackerConfig,
+              instruments: Optional[np.ndarray]) -> None:
+    """Adds corner trackers inside the current AC (off the instruments); their reference positions
+    by the inverse of the fitted motion."""
+    mask = geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, config, instruments)
+    for x, y in tr.points.astype(int):  # keep new corners away from existing trackers
+        cv2.circle(mask, (int(x), int(y)), 5, 0, -1)
+    # occluded trackers keep their places: they come back when the instrument has gone
+    want = max(0, min(config.max_trackers, tr.n_started) - len(tr.points) - len(tr.hidden_ref))
+    if want < 4:
+        return
+    corners = corner_points(p.gray, mask, want)
+    if len(corners) == 0:
+        return
+    try:
+        ref = motion.inverse(corners).astype(np.float32)
+    except np.linalg.LinAlgError:
+        return
+    tr.points = np.vstack([tr.points, corners])
+    tr.ref_points = np.vstack([tr.ref_points, ref])
+    tr.n_started = len(tr.points) + len(tr.hidden_ref)
+    tr.ref_anchor = tr.ref_points.mean(axis=0)
+
+
+# ------------------------------------------------------------------------------------ the step
+def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, lk: dict, lk_back: dict,
+            instruments: Optional[InstrumentsOf] = None) -> Tuple[Optional[Track], str]:
+    """One frame of tracking, ``prev`` -> ``p``: (the next track, "") or (None, why it failed).
+    ``instruments`` gives a frame's instrument masks (None: instrument masking is off)."""
+    tr = dataclasses.replace(track)  # arrays are replaced below, never written into
+    nxt, alive = follow_points(prev.gray, p.gray, tr.points, lk, lk_back, config.lk_fb_threshold)
+    here = None
+    if instruments is not None:
+        here = instruments(p)
+        # lost near an instrument now or in the frame before: LK lost it to the instrument
+        near = cv2.bitwise_or(here, instruments(prev))
+        covered = covered_trackers(instruments(p, covering=True), near, tr.points, nxt, alive, config.lk_window)
+        nxt, alive = set_aside_covered(tr, nxt, alive, covered)
+    if config.exits_are_not_losses:
+        alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
+    tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
+    if too_few_trackers(tr, config):
+        return None, "too few trackers"
+    motion, polygon = fit_and_move(tr, config)
+    if motion is None:
+        return None, polygon
+    if piled_up(tr, motion, polygon, p.size, config):
+        return None, "trackers piled on one side"
+    live = len(tr.points)
+    tr.polygon, tr.h = polygon, motion.h
+    if len(tr.hidden_ref):
+        # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
+        uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0)
+    if config.replenish_fraction > 0 and live < config.replenish_fraction * tr.n_started:
+        replenish(tr, p, motion, config, here)
+    return tr, ""
