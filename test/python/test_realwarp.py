@@ -203,8 +203,16 @@ def test_texture_score_follows_the_tissue_and_the_still_polygon_does_not():
     scores = pingpong.texture_scores(first, moved, drawn, drawn + (14.0, -9.0))
     assert scores["tracked"] > 0.98
     assert scores["still"] < pingpong.MOVED_NCC < scores["tracked"]
-    # a claimed polygon of another vertex count has no homography to the drawn one
-    assert pingpong.texture_scores(first, moved, drawn, drawn[:4])["tracked"] is None
+    # the default (deformable) motion model claims the drawn outline with its edges split: scored
+    # along the outline, as well as the polygon of the drawn vertices
+    from softtrack.motion_model import densify
+    dense = densify(drawn) + (14.0, -9.0)
+    assert len(dense) > len(drawn)
+    assert pingpong.texture_scores(first, moved, drawn, dense)["tracked"] > 0.98
+    # and a polygon in the wrong place scores as what it covers, below the still polygon
+    wrong = pingpong.texture_scores(first, moved, drawn, densify(drawn) + (-40.0, 30.0))["tracked"]
+    assert wrong < scores["still"]
+    assert pingpong.texture_scores(first, moved, drawn, None)["tracked"] is None
     assert pingpong.pingpong_sequence([1, 2, 3]) == [1, 2, 3, 2, 1]
 
 

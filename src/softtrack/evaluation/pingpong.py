@@ -80,17 +80,36 @@ def ncc(a: np.ndarray, b: np.ndarray) -> Optional[float]:
     return None if den <= 0 else float((a * b).sum() / den)
 
 
+def resample_outline(polygon: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points evenly spaced along the closed outline of ``polygon``, from its first vertex."""
+    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
+    ring = np.vstack([poly, poly[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ring, axis=0), axis=1))])
+    at = np.linspace(0.0, arc[-1], n, endpoint=False)
+    return np.stack([np.interp(at, arc, ring[:, 0]), np.interp(at, arc, ring[:, 1])], axis=1)
+
+
+#: points along both outlines when the claimed polygon has another vertex count than the drawn one
+OUTLINE_POINTS = 64
+
+
 def texture_scores(first: np.ndarray, current: np.ndarray, drawn: np.ndarray,
                    tracked: Optional[np.ndarray]) -> Dict[str, Optional[float]]:
     """The tracked and still texture scores of one frame (module docstring); the tracked one is
-    None when nothing is claimed or the claimed polygon has another number of points."""
+    None when nothing is claimed. The homography is fitted vertex to vertex; when the claimed
+    polygon has another number of vertices (a deformable motion model splits the drawn edges so
+    that the outline can bend: its first vertex is still the drawn first one), between points
+    evenly spaced along both outlines from their first vertices."""
     h, w = first.shape[:2]
     mask = interior_mask(drawn, (w, h))
     g0, g = _gray(first), _gray(current)
     still = ncc(g0[mask], g[mask])
     score = None
-    if tracked is not None and len(tracked) == len(drawn):
-        H, _ = cv2.findHomography(np.asarray(drawn, np.float64), np.asarray(tracked, np.float64), 0)
+    if tracked is not None and len(tracked) >= 3:
+        src, dst = np.asarray(drawn, np.float64), np.asarray(tracked, np.float64)
+        if len(src) != len(dst):
+            src, dst = resample_outline(src, OUTLINE_POINTS), resample_outline(dst, OUTLINE_POINTS)
+        H, _ = cv2.findHomography(src, dst, 0)
         if H is not None:
             # frame-0 pixel p shows what the tracker says is at H p in the current frame
             back = cv2.warpPerspective(g, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
