@@ -558,3 +558,21 @@ def test_cut_before_init_does_nothing_and_thesis_reinitializes_after_it(panning_
     before = len(tr.reinit_history)
     r = tr.update(seq.frames[2])  # thesis: re-initialized on this very frame, not tracked into it
     assert len(tr.reinit_history) == before + 1 and r.phase in (REINIT, TRACKING)
+
+
+@pytest.mark.parametrize("mode", ["realtime", "thesis"])
+def test_the_phases_of_a_run_follow_the_transition_table(blackout_sequence, mode):
+    """Every change of phase a run reports is one that TRANSITIONS has (tracking -> re-finding at the
+    black-out, back to tracking once re-found); a change the table does not have is refused."""
+    from softtrack.tracker import TRANSITIONS
+
+    allowed = {(before, after) for (before, _event), after in TRANSITIONS.items()}
+    tr, results = run(blackout_sequence, mode, pace=0.02 if mode == "realtime" else 0.0)
+    changes = {(a.phase, b.phase) for a, b in zip(results, results[1:]) if a.phase != b.phase}
+    assert changes <= allowed, changes - allowed
+    assert (TRACKING, REINIT) in changes and (REINIT, TRACKING) in changes, changes
+    fresh = Tracker(TrackerConfig.preset(mode))
+    fresh.init(blackout_sequence.frames[0], blackout_sequence.polygon)
+    with pytest.raises(RuntimeError, match="no transition"):
+        fresh._transition("found")  # nothing was being re-found
+    fresh.close()

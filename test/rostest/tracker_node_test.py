@@ -256,6 +256,34 @@ class TrackerNodeTest(unittest.TestCase):
             self.assertEqual(len(fatal), 1, text)
             self.assertIn("bad parameter", fatal[0])
 
+    def test_5b_bag_gate_bad_parameters_and_timeout_are_one_line_each(self):
+        """The bag gate as a user would start it by hand: a bad parameter is one fatal line and exit
+        status 2; what it waits for never connecting is one error line after ~timeout and exit
+        status 1, the bag left paused (here: no bag at all)."""
+        base = ["rosrun", "softtrack", "bag_gate", "__name:=softtrack_bag_gate_check"]
+        for args, words in ((["_timeout:=soon", "_player:=/bag_player"], "bad parameter"),
+                            (["_wait_for:=nonsense", "_player:=/bag_player"], "bad parameter"),
+                            (["_timeout:=1"], "bad parameter")):  # no ~player
+            out = subprocess.run(base + args, capture_output=True, text=True, timeout=60)
+            text = out.stdout + out.stderr
+            self.assertEqual(out.returncode, 2, text)
+            self.assertNotIn("Traceback", text)
+            fatal = [line for line in text.splitlines() if "FATAL" in line]
+            self.assertEqual(len(fatal), 1, text)
+            self.assertIn(words, fatal[0])
+        t0 = time.time()
+        out = subprocess.run(base + ["_player:=/no_such_player", "_timeout:=1.0",
+                                     "_wait_for:=['/no_such_topic /no_such_node']"],
+                             capture_output=True, text=True, timeout=60)
+        text = out.stdout + out.stderr
+        self.assertEqual(out.returncode, 1, text)
+        self.assertNotIn("Traceback", text)
+        errors = [line for line in text.splitlines() if "ERROR" in line]
+        self.assertEqual(len(errors), 1, text)
+        self.assertIn("gave up after 1 s", errors[0])
+        self.assertIn("/no_such_topic", errors[0])
+        self.assertLess(time.time() - t0, 30.0)
+
     def test_6_a_new_camera_size_refinds_the_drawn_ac_not_the_last_place(self):
         """The camera comes back at another size (960x540 for 25+ frames: a new camera mode) with
         the view moved (the clip from its start: the last AC's place is frame 74's). The skipped
