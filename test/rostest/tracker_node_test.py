@@ -247,14 +247,20 @@ class TrackerNodeTest(unittest.TestCase):
                                    ("tracker_node", "warm_up_size", "[0, 1]"),
                                    ("tracker_node", "yield_to_reinit", "-1"),
                                    ("tool_distance_node", "heap_trim_period", "soon")):
-            out = subprocess.run(["rosrun", "softtrack", node, "__name:=softtrack_bad_param",
-                                  f"_{param}:={value}"], capture_output=True, text=True, timeout=60)
-            text = out.stdout + out.stderr
-            self.assertEqual(out.returncode, 2, text)
-            self.assertNotIn("Traceback", text)
-            fatal = [line for line in text.splitlines() if "FATAL" in line]
-            self.assertEqual(len(fatal), 1, text)
-            self.assertIn("bad parameter", fatal[0])
+            self.assert_one_line_exit(["rosrun", "softtrack", node, "__name:=softtrack_bad_param",
+                                       f"_{param}:={value}"], 2, "FATAL", "bad parameter")
+
+    def assert_one_line_exit(self, command, status, level, words):
+        """``command`` exits with ``status`` and says ``words`` in exactly one line of ``level``
+        (FATAL, ERROR), without a traceback; returns that line."""
+        out = subprocess.run(command, capture_output=True, text=True, timeout=60)
+        text = out.stdout + out.stderr
+        self.assertEqual(out.returncode, status, text)
+        self.assertNotIn("Traceback", text)
+        lines = [line for line in text.splitlines() if level in line]
+        self.assertEqual(len(lines), 1, text)
+        self.assertIn(words, lines[0])
+        return lines[0]
 
     def test_5b_bag_gate_bad_parameters_and_timeout_are_one_line_each(self):
         """The bag gate as a user would start it by hand: a bad parameter is one fatal line and exit
@@ -264,24 +270,12 @@ class TrackerNodeTest(unittest.TestCase):
         for args, words in ((["_timeout:=soon", "_player:=/bag_player"], "bad parameter"),
                             (["_wait_for:=nonsense", "_player:=/bag_player"], "bad parameter"),
                             (["_timeout:=1"], "bad parameter")):  # no ~player
-            out = subprocess.run(base + args, capture_output=True, text=True, timeout=60)
-            text = out.stdout + out.stderr
-            self.assertEqual(out.returncode, 2, text)
-            self.assertNotIn("Traceback", text)
-            fatal = [line for line in text.splitlines() if "FATAL" in line]
-            self.assertEqual(len(fatal), 1, text)
-            self.assertIn(words, fatal[0])
+            self.assert_one_line_exit(base + args, 2, "FATAL", words)
         t0 = time.time()
-        out = subprocess.run(base + ["_player:=/no_such_player", "_timeout:=1.0",
-                                     "_wait_for:=['/no_such_topic /no_such_node']"],
-                             capture_output=True, text=True, timeout=60)
-        text = out.stdout + out.stderr
-        self.assertEqual(out.returncode, 1, text)
-        self.assertNotIn("Traceback", text)
-        errors = [line for line in text.splitlines() if "ERROR" in line]
-        self.assertEqual(len(errors), 1, text)
-        self.assertIn("gave up after 1 s", errors[0])
-        self.assertIn("/no_such_topic", errors[0])
+        error = self.assert_one_line_exit(base + ["_player:=/no_such_player", "_timeout:=1.0",
+                                                  "_wait_for:=['/no_such_topic /no_such_node']"],
+                                          1, "ERROR", "gave up after 1 s")
+        self.assertIn("/no_such_topic", error)
         self.assertLess(time.time() - t0, 30.0)
 
     def test_6_a_new_camera_size_refinds_the_drawn_ac_not_the_last_place(self):
@@ -298,6 +292,16 @@ class TrackerNodeTest(unittest.TestCase):
         sent = []
         for i in range(len(big)):
             sent.append((i, self.publish(big[i])))
+            rate.sleep()
+        # re-finding races the frames on a loaded machine (CI once saw none within the clip's 50
+        # frames): the camera then holds still on the clip's last frame for up to 30 s
+        last = len(big) - 1
+        deadline = time.time() + 30.0
+        while time.time() < deadline:
+            with self.lock:
+                if any(m.valid for m in self.received.values() if m.image_width == 960):
+                    break
+            sent.append((last, self.publish(big[last])))
             rate.sleep()
         time.sleep(1.0)
         with self.lock:
