@@ -154,13 +154,9 @@ class ToolDistanceNode:
 
     def on_constraint(self, msg):
         now = self.check_time_jump()  # a new timeline's first message must not be judged against the old's
-        if not now.is_zero() and (msg.header.stamp - now).to_sec() > self.max_age:
-            # stamped ahead of ROS time: the old timeline's, arriving after time went back (a bag
-            # loop). Taken in, it would stand as the newest over every message of the new timeline,
-            # and a "lost" (which ends everything up to the newest) would bar them all.
-            self.future_constraints += 1
-            rospy.logwarn_throttle(5.0, "tool distance: a constraint stamped %.2f s ahead of ROS time "
-                                   "ignored (time went back?)", (msg.header.stamp - now).to_sec())
+        # Taken in, it would stand as the newest over every message of the new timeline, and a
+        # "lost" (which ends everything up to the newest) would bar them all.
+        if self.from_old_timeline(msg.header.stamp, now, "a constraint"):
             return
         with self.lock:
             self.constraint_arrivals.arrived()
@@ -179,12 +175,9 @@ class ToolDistanceNode:
             rospy.logerr_throttle(5.0, "tool distance: constraint points skipped: %s", exc)
             return
         now = self.check_time_jump()
-        if not now.is_zero() and (msg.header.stamp - now).to_sec() > self.max_age:
-            # the old timeline's points, arriving after time went back: taken in, they would stand
-            # as the newest and turn away every newer cloud of the new timeline as late
-            self.future_constraints += 1
-            rospy.logwarn_throttle(5.0, "tool distance: constraint points stamped %.2f s ahead of ROS time "
-                                   "ignored (time went back?)", (msg.header.stamp - now).to_sec())
+        # taken in, they would stand as the newest and turn away every newer cloud of the new
+        # timeline as late
+        if self.from_old_timeline(msg.header.stamp, now, "constraint points"):
             return
         stamp = msg.header.stamp.to_nsec()
         with self.lock:
@@ -208,6 +201,18 @@ class ToolDistanceNode:
         rospy.logdebug("tool distance: k-d tree of %d points in %.2f ms", len(index),
                        (time.perf_counter() - t0) * 1e3)
         self.update(force=True)
+
+    def from_old_timeline(self, stamp, now, what: str) -> bool:
+        """Whether a message stamped ``stamp`` is ahead of ROS time ``now`` by more than ~max_age:
+        the old timeline's, arriving after time went back (a bag loop). Counted and logged
+        (throttled); the caller ignores it."""
+        ahead = (stamp - now).to_sec()
+        if now.is_zero() or ahead <= self.max_age:
+            return False
+        self.future_constraints += 1
+        rospy.logwarn_throttle(5.0, "tool distance: %s stamped %.2f s ahead of ROS time ignored (time went "
+                               "back?)", what, ahead)
+        return True
 
     def check_time_jump(self):
         """ROS time now; drops the constraint points when it went back: their stamps are of another
