@@ -55,10 +55,14 @@ test-python:
 
 # catkin_test_results names the failed files; tools/test-failures.py then says why, last, where
 # the tail of a CI log shows it. The C++ tests find the footage by SOFTTRACK_DATA: set here to the
-# folder the resolver (softtrack.footage) found.
+# folder the resolver (softtrack.footage) found. The test programs build in parallel; the tests
+# then run one at a time (-j1): catkin_make's default -jN -lN started a second rostest whenever the
+# load dipped, and the real-time tests (rates, re-finding within a clip) assume the machine's two
+# cores are theirs (CI failed twice on two rostests sharing it).
 test-ros:
 	data=$$($(PY) -m softtrack.footage path) && export SOFTTRACK_DATA="$$data" && \
-	  cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) run_tests 2>&1 | $(ROOT)/tools/quiet-build.sh
+	  cd $(WS) && $(ROSENV) && catkin_make $(CATKIN_ARGS) tests 2>&1 | $(ROOT)/tools/quiet-build.sh && \
+	  catkin_make $(CATKIN_ARGS) run_tests -j1 -l1 2>&1 | $(ROOT)/tools/quiet-build.sh
 	cd $(WS) && $(ROSENV) && catkin_test_results build/test_results || { $(ROOT)/tools/test-failures.py build/test_results; exit 1; }
 
 bench:

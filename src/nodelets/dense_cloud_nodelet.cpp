@@ -31,6 +31,9 @@ namespace
 {
 namespace enc = sensor_msgs::image_encodings;
 
+/// Rectified left images held for a subscriber that reads late (the tracker node): 5 x 2.7 MB at most.
+constexpr uint32_t kTrackerImageQueue = 5;
+
 /// Colour order of a supported input encoding; false if the encoding is not supported.
 bool colorOrderOf(const std::string& encoding, ColorOrder& order)
 {
@@ -189,8 +192,10 @@ void DenseCloudNodelet::onInit()
     image_transport::SubscriberStatusCallback image_connect_cb =
         boost::bind(&DenseCloudNodelet::connectCallback, this);
     points_pub_ = nh.advertise<sensor_msgs::PointCloud2>("points2", 1, connect_cb, connect_cb);
-    left_image_pub_ =
-        image_transport_->advertise("left/image_rect_color", 1, image_connect_cb, image_connect_cb);
+    // The tracker node answers every image it receives (latest-wins in its own mailbox); a queue of
+    // one here lost images before it whenever its Python reader fell a frame behind.
+    left_image_pub_ = image_transport_->advertise("left/image_rect_color", kTrackerImageQueue,
+                                                  image_connect_cb, image_connect_cb);
     left_info_pub_ = nh.advertise<sensor_msgs::CameraInfo>("left/camera_info_rect", 1, connect_cb,
                                                            connect_cb);
     disparity_pub_ = nh.advertise<stereo_msgs::DisparityImage>("disparity", 1, connect_cb, connect_cb);

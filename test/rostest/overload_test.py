@@ -37,8 +37,11 @@ class OverloadTest(unittest.TestCase):
         self.assertEqual(fails, [], "\n".join(fails))
 
         acc = summary["accounting"]
-        # the input really was more than the pipeline processes, and what it skipped was counted
-        self.assertGreater(summary["input_hz"], 0.8 * args.rate, "the driver did not reach its rate")
+        # the input really was more than the pipeline processes, and what it skipped was counted.
+        # The driver shares the two cores with the pipeline it overloads: it published 93-99 Hz of
+        # the 125 asked in two runs (CI and here, 17 Dec 2026). What the test is about is the ratio
+        # of input to answers (min_overload, below); this only says the driver ran at all.
+        self.assertGreater(summary["input_hz"], 0.5 * args.rate, "the driver did not reach half its rate")
         # (on CI's two cores the stereo matcher alone cannot keep up with 50 Hz; a machine that
         # answers every frame needs a higher rate for this test to mean anything)
         self.assertLess(acc["answered"], acc["published"], "no overload: every frame was answered")

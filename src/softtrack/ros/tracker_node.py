@@ -33,8 +33,9 @@ reset) drops the kept frames and re-initializes the tracker from its model buffe
 tracking across the cut.  Watchdog and diagnostics run on the wall clock (a paused bag stops ROS
 time; a time jump back would end a rospy.Timer).
 
-Latency stays bounded: the subscriber keeps only the newest image (queue_size=1) and hands it to a
-processing thread through a one-slot mailbox; an image replaced before it was processed is counted
+Latency stays bounded: the subscriber's callback only files each image (rospy's queue holds the
+few that come while it waits for the GIL) and hands it to a processing thread through a one-slot,
+latest-wins mailbox; an image replaced before it was processed is counted
 as dropped and answered with a not-valid ActiveConstraint of phase "dropped" stamped with it (just
 before the next image's answer: answers keep the images' order), so that every image received gets
 an answer.  Under sustained overload while the re-initialization worker runs, the processing
@@ -132,6 +133,10 @@ def config_from_params() -> TrackerConfig:
 def default_state_dir() -> str:
     ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
     return os.path.join(ros_home, "softtrack")
+
+
+#: rospy's queue for ``image``: images that arrive while on_image waits (it only files them)
+IMAGE_QUEUE = 5
 
 
 class Mailbox:
@@ -286,7 +291,12 @@ class TrackerNode:
         self.worker = threading.Thread(target=self.loop, name="softtrack-tracker", daemon=True)
         self.worker.start()
         start_periodic("softtrack: diagnostics", 1.0, self.publish_diagnostics)
-        self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=1,
+        # the mailbox does the latest-wins dropping (each image it replaces is answered "dropped");
+        # rospy's own queue only has to hold the images that come while on_image waits for the GIL
+        # (the processing thread's Python code): with a queue of one those were lost unanswered
+        # (10 of 200 frames of bag_command.test's 1x bag once, and 16 % of the soak's images under
+        # load, docs/soak.md). on_image only files the image, so a queue of a few adds no latency.
+        self.sub = rospy.Subscriber("image", Image, self.on_image, queue_size=IMAGE_QUEUE,
                                     buff_size=2 ** 24, tcp_nodelay=True)
 
     # ------------------------------------------------------------------ services
