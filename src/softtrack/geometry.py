@@ -182,16 +182,30 @@ def largest_contour(mask: np.ndarray, epsilon: float = 1.0) -> Optional[np.ndarr
     return approx if len(approx) >= 3 else None
 
 
-def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: float) -> bool:
-    """Rejects homographies that fold, flip or blow up the polygon (RANSAC can return them)."""
+def horizon_between(h: np.ndarray, poly: np.ndarray) -> bool:
+    """True when the line a homography sends to infinity (its horizon) passes between the image
+    origin and some vertex of ``poly``: a strongly projective warp, whose horizon crosses the image."""
+    denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + h[2, 2]
+    return bool(np.any(np.sign(denom) != np.sign(h[2, 2])))
+
+
+def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: float,
+                           allow_horizon_in_view: bool = False) -> bool:
+    """Rejects homographies that fold, flip or blow up the polygon (RANSAC can return them), and,
+    unless ``allow_horizon_in_view``, those whose horizon passes between the image origin and the
+    polygon (horizon_between): a warp that strongly projective is not followed. Following them
+    (17 Dec 2026, docs/results.md) kept real1's AC where it was lost 5 times in 200 frames, but
+    lowered the held-out real3's F1@0.8 from 0.69-0.72 to 0.39-0.50 (more frames claimed, less
+    exactly), and exp2's mean Jaccard from 0.90 to 0.86."""
     if h is None or not np.all(np.isfinite(h)):
         return False
-    if abs(h[2, 2]) < 1e-12:
-        return False
-    h = h / h[2, 2]
-    # every vertex must stay on the camera's side of the line at infinity (no fold-over)
-    denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + 1.0
-    if np.any(denom <= 1e-3):
+    # every vertex must stay on one side of the line at infinity (no fold-over), whichever side:
+    # h and -h are one homography (that the origin's side is asked for is a separate choice, below)
+    denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + h[2, 2]
+    denom = denom * np.sign(np.median(denom))
+    if not np.all(denom > 1e-3 * np.max(np.abs(denom))):
+        return False  # a vertex beyond the horizon, on it, or magnified 1000x more than another
+    if not allow_horizon_in_view and horizon_between(h, poly):
         return False
     moved = transform_points(h, poly)
     a0, a1 = polygon_area(poly), polygon_area(moved)

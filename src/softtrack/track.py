@@ -114,14 +114,19 @@ def set_aside_covered(tr: Track, nxt: np.ndarray, alive: np.ndarray, covered: np
     return nxt, alive
 
 
+def in_view(points: np.ndarray, size: Tuple[int, int], margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: the points (finite) at least ``margin`` px inside a ``size`` = (w, h) image."""
+    w, hgt = size
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(points).all(axis=1) & (points[:, 0] >= margin) & (points[:, 1] >= margin)
+                & (points[:, 0] <= w - 1 - margin) & (points[:, 1] <= hgt - 1 - margin))
+
+
 def drop_exits(tr: Track, nxt: np.ndarray, alive: np.ndarray, size: Tuple[int, int], margin: float) -> np.ndarray:
     """``alive`` without the trackers that left the view (near the border and gone, or moved
     outside); they are no longer counted as started, so leaving is not losing."""
-    w, hgt = size
-    old = tr.points
-    near = (old[:, 0] < margin) | (old[:, 1] < margin) | (old[:, 0] > w - 1 - margin) | (
-        old[:, 1] > hgt - 1 - margin)
-    outside = (nxt[:, 0] < 0) | (nxt[:, 1] < 0) | (nxt[:, 0] > w - 1) | (nxt[:, 1] > hgt - 1)
+    near = ~in_view(tr.points, size, margin)
+    outside = ~in_view(nxt, size)
     exited = (near & ~alive) | outside
     alive = alive & ~outside
     if exited.any():
@@ -169,12 +174,8 @@ def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int
     tracker, placed by the fitted motion. Those it puts outside the view have left it (no longer
     started)."""
     pos = to_current(tr.hidden_ref).astype(np.float32)
-    w, hgt = size
-    inside = (pos[:, 0] >= margin) & (pos[:, 1] >= margin) & (pos[:, 0] <= w - 1 - margin) & (
-        pos[:, 1] <= hgt - 1 - margin)
-    back = inside & ~on_mask(instruments, pos)
-    gone = ~np.isfinite(pos).all(axis=1) | ((pos[:, 0] < 0) | (pos[:, 1] < 0) | (pos[:, 0] > w - 1) | (
-        pos[:, 1] > hgt - 1))
+    back = in_view(pos, size, margin) & ~on_mask(instruments, pos)
+    gone = ~in_view(pos, size)
     if back.any():
         tr.points = np.vstack([tr.points, pos[back]])
         tr.ref_points = np.vstack([tr.ref_points, tr.hidden_ref[back]])

@@ -124,8 +124,6 @@ def check_frame(frame, expected_size: Optional[Tuple[int, int]] = None) -> None:
                          f"{frame.shape[1]}x{frame.shape[0]}")
 
 
-
-
 class Tracker:
     def __init__(self, config: Optional[TrackerConfig] = None):
         self.config = config or TrackerConfig()
@@ -154,6 +152,8 @@ class Tracker:
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, int]] = collections.deque(maxlen=25)
         self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
+        #: why the last tracking step failed (softtrack.track.advance's reason; for logs and tests)
+        self.last_failure: str = ""
         #: the last frame's softtrack.visibility judgement (None before one; for logs and tests)
         self.last_visibility: Optional[Visibility] = None
         #: every finished re-initialization attempt, accepted or not (for benchmarks and logs)
@@ -516,8 +516,9 @@ class Tracker:
             self._force = False
             return False
         instruments = self._instruments if self.config.instrument_masking else None
-        moved, _why = advance(self._track, self._prev, p, self.config, self._lk, self._lk_back, instruments)
+        moved, why = advance(self._track, self._prev, p, self.config, self._lk, self._lk_back, instruments)
         if moved is None:
+            self.last_failure = why
             return False
         self._track = moved
         self._last_area = geometry.polygon_area(moved.polygon)

@@ -54,6 +54,28 @@ def test_implausible_warps_are_rejected():
     assert not geometry.is_plausible_quad_warp(np.diag([5.0, 5.0, 1.0]), sq, 3.0)
     fold = np.array([[1, 0, 0], [0, 1, 0], [-0.05, 0, 1.0]])  # line at infinity through the square
     assert not geometry.is_plausible_quad_warp(fold, sq, 3.0)
+    assert not geometry.is_plausible_quad_warp(-fold, sq, 3.0)  # the same homography
+
+
+def test_a_warp_with_its_horizon_between_the_origin_and_the_ac():
+    # fitted by RANSAC to the 150 trackers of the real-texture scene real1 (frame 18, processing
+    # scale): the AC 1.10x its area, orientation kept, no vertex near the horizon; but the image
+    # origin is on the horizon's other side, so h[2, 2] has the other sign than at the AC
+    h = np.array([[-6.17557, -3.44843, 2166.3689], [-1.95339, -7.02201, 1943.8132],
+                  [-0.00483, -0.00804, 1.0]])
+    ac = np.array([[475.8, 353.7], [452.6, 393.8], [420.5, 424.6], [380.5, 413.7], [359.5, 378.7],
+                   [375.3, 341.6], [388.1, 321.8], [433.4, 317.1], [462.2, 315.2]])
+    moved = geometry.transform_points(h, ac)
+    assert 1.0 < geometry.polygon_area(moved) / geometry.polygon_area(ac) < 1.3
+    assert np.linalg.norm(moved - ac, axis=1).max() < 40  # a small motion, not a wild warp
+    assert geometry.horizon_between(h, ac) and not geometry.horizon_between(np.eye(3), ac)
+    # no fold: plausible when a horizon in view is allowed, with either sign of h
+    assert geometry.is_plausible_quad_warp(h, ac, 3.0, allow_horizon_in_view=True)
+    assert geometry.is_plausible_quad_warp(-h, ac, 3.0, allow_horizon_in_view=True)
+    # refused by default (what the tracking step and re-finding use)
+    assert not geometry.is_plausible_quad_warp(h, ac, 3.0)
+    assert not geometry.is_plausible_quad_warp(-h, ac, 3.0)
+    assert geometry.is_plausible_quad_warp(np.eye(3), ac, 3.0)
 
 
 def test_presets_carry_the_thesis_values():

@@ -576,3 +576,19 @@ def test_the_phases_of_a_run_follow_the_transition_table(blackout_sequence, mode
     with pytest.raises(RuntimeError, match="no transition"):
         fresh._transition("found")  # nothing was being re-found
     fresh.close()
+
+
+def test_a_tracking_failure_says_why(panning_sequence):
+    """last_failure names the step's reason (softtrack.track.advance) when the AC is lost: here a
+    frame of noise comes (the visibility check off, so it is tracked into), where no tracker's
+    point is found again."""
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime", visibility_check=False))
+    tr.init(seq.frames[0], seq.polygon)
+    assert tr.update(seq.frames[1]).phase == TRACKING and tr.last_failure == ""
+    noise = np.random.default_rng(0).integers(0, 256, seq.frames[2].shape, dtype=np.uint8)
+    r = tr.update(noise)
+    tr.close()
+    assert r.phase == REINIT and r.polygon is None
+    assert tr.last_failure in ("too few trackers", "no motion fits the trackers", "implausible warp",
+                               "the AC folds", "trackers piled on one side"), tr.last_failure
