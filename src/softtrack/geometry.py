@@ -182,30 +182,20 @@ def largest_contour(mask: np.ndarray, epsilon: float = 1.0) -> Optional[np.ndarr
     return approx if len(approx) >= 3 else None
 
 
-def horizon_between(h: np.ndarray, poly: np.ndarray) -> bool:
-    """True when the line a homography sends to infinity (its horizon) passes between the image
-    origin and some vertex of ``poly``: a strongly projective warp, whose horizon crosses the image."""
-    denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + h[2, 2]
-    return bool(np.any(np.sign(denom) != np.sign(h[2, 2])))
-
-
 def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: float,
                            allow_horizon_in_view: bool = False) -> bool:
     """Rejects homographies that fold, flip or blow up the polygon (RANSAC can return them), and,
-    unless ``allow_horizon_in_view``, those whose horizon passes between the image origin and the
-    polygon (horizon_between): a warp that strongly projective is not followed. Following them
-    (17 Dec 2026, docs/results.md) kept real1's AC where it was lost 5 times in 200 frames, but
-    lowered the held-out real3's F1@0.8 from 0.69-0.72 to 0.39-0.50 (more frames claimed, less
-    exactly), and exp2's mean Jaccard from 0.90 to 0.86."""
+    unless ``allow_horizon_in_view``, those whose horizon (the line sent to infinity) passes
+    between the image origin and the polygon: so strongly projective a warp is not followed
+    (measured both ways on the real-texture scenes, docs/results.md, 17 Dec 2026)."""
     if h is None or not np.all(np.isfinite(h)):
         return False
-    # every vertex must stay on one side of the line at infinity (no fold-over), whichever side:
-    # h and -h are one homography (that the origin's side is asked for is a separate choice, below)
     denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + h[2, 2]
-    denom = denom * np.sign(np.median(denom))
-    if not np.all(denom > 1e-3 * np.max(np.abs(denom))):
-        return False  # a vertex beyond the horizon, on it, or magnified 1000x more than another
-    if not allow_horizon_in_view and horizon_between(h, poly):
+    # every vertex must stay on one side of the horizon (no fold-over): the image origin's side
+    # (h[2, 2]), or, when a horizon in view is allowed, whichever side the AC is on (h and -h are
+    # one homography)
+    side = np.median(denom) if allow_horizon_in_view else h[2, 2]
+    if abs(side) < 1e-12 or np.any(denom / side <= 1e-3):
         return False
     moved = transform_points(h, poly)
     a0, a1 = polygon_area(poly), polygon_area(moved)

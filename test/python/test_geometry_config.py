@@ -68,7 +68,8 @@ def test_a_warp_with_its_horizon_between_the_origin_and_the_ac():
     moved = geometry.transform_points(h, ac)
     assert 1.0 < geometry.polygon_area(moved) / geometry.polygon_area(ac) < 1.3
     assert np.linalg.norm(moved - ac, axis=1).max() < 40  # a small motion, not a wild warp
-    assert geometry.horizon_between(h, ac) and not geometry.horizon_between(np.eye(3), ac)
+    denom = h[2, 0] * ac[:, 0] + h[2, 1] * ac[:, 1] + h[2, 2]
+    assert np.all(denom < 0) and h[2, 2] > 0  # the horizon between the origin and every vertex
     # no fold: plausible when a horizon in view is allowed, with either sign of h
     assert geometry.is_plausible_quad_warp(h, ac, 3.0, allow_horizon_in_view=True)
     assert geometry.is_plausible_quad_warp(-h, ac, 3.0, allow_horizon_in_view=True)

@@ -2,8 +2,9 @@
 
 The tracker node persists the surgeon's AC in ``~state_dir`` (default ``~/.ros/softtrack``) and
 re-reads it after a restart or a camera size change.  A test left on the default shares that file
-with the user's own tracker and with every other test: in a fresh-clone CI run, tracker_node.test's
-size change re-found dvrk_replay.test's definition (another scene), written there meanwhile.
+with the user's own tracker and with every other test: in a fresh-clone run where rostests ran side
+by side, tracker_node.test's size change could re-find the definition dvrk_replay.test (another
+scene) had written there meanwhile.
 """
 
 import pathlib
