@@ -1,0 +1,96 @@
+#!/usr/bin/env python3
+"""Why and where a scene's AC is lost or claimed wrongly: the tracker on a scene folder written by
+``softtrack simulate`` (left/, gt.jsonl, polygon.json), frame by frame.
+
+    .venv/bin/softtrack simulate real2 --out /tmp/real2 --quiet
+    .venv/bin/python tools/loss_reasons.py /tmp/real2 [--mode thesis] [--param KEY=VALUE] [--every 4]
+
+Prints one line per frame (every N-th with ``--every``): frame, visibility, the instrument's share
+of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or there is no truth) and,
+on the frame a tracking step failed, its reason (``Tracker.last_failure``). Then the mean Jaccard
+while visible (unclaimed frames 0), the count of each reason, and the spans of frames claimed below
+``--bad`` Jaccard (wrong ACs marked valid). Frames are fed as fast as they are tracked (no
+``--fps`` pacing as in ``softtrack track``), so the realtime mode's worker races them differently.
+A diagnostic: it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from softtrack.config import TrackerConfig
+from softtrack.geometry import polygon_jaccard
+from softtrack.track_cli import UserError, parse_params, read_polygon_file
+from softtrack.tracker import Tracker
+
+
+def spans(frames):
+    """[(first, last)] of runs of consecutive frame numbers."""
+    out = []
+    for f in frames:
+        if out and f == out[-1][1] + 1:
+            out[-1][1] = f
+        else:
+            out.append([f, f])
+    return [tuple(s) for s in out]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("scene", help="a folder written by softtrack simulate")
+    p.add_argument("--mode", choices=("realtime", "thesis"), default="realtime")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--every", type=int, default=1, help="print every N-th frame (default 1)")
+    p.add_argument("--bad", type=float, default=0.7, help="a claimed AC below this Jaccard is wrong")
+    args = p.parse_args(argv)
+    scene = Path(args.scene)
+    try:
+        frames = sorted((scene / "left").glob("*.png"))
+        if not frames or not (scene / "gt.jsonl").is_file():
+            raise UserError(f"{scene} is not a scene folder (left/*.png and gt.jsonl, as softtrack "
+                            "simulate writes)")
+        truth = [json.loads(line) for line in (scene / "gt.jsonl").read_text().splitlines() if line]
+        if len(truth) != len(frames):
+            raise UserError(f"{scene}: {len(frames)} frames but {len(truth)} lines in gt.jsonl")
+        polygon = np.array(read_polygon_file(str(scene / "polygon.json")), float)
+        config = TrackerConfig.from_mapping({"mode": args.mode, **parse_params(args.param)})
+    except (UserError, ValueError) as exc:
+        print(f"loss_reasons: {exc}", file=sys.stderr)
+        return 2
+    tracker = Tracker(config)
+    scores, reasons, bad = [], collections.Counter(), []
+    try:
+        for i, (path, gt) in enumerate(zip(frames, truth)):
+            frame = cv2.imread(str(path))
+            result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
+            jac = None
+            if gt["polygon"] and result.polygon is not None:
+                jac = polygon_jaccard(np.asarray(result.polygon), np.array(gt["polygon"]))
+                if jac < args.bad:
+                    bad.append(i)
+            if gt["polygon"]:
+                scores.append(jac or 0.0)
+            why = tracker.last_failure
+            tracker.last_failure = ""  # so that each reason is printed on the frame it failed
+            if why:
+                reasons[why] += 1
+            if i % args.every == 0 or why:
+                print(i, gt["visibility"], f"{gt.get('instrument_fraction', 0.0):.2f}", result.phase,
+                      "-" if jac is None else f"{jac:.3f}", why)
+    finally:
+        tracker.close()
+    print(f"mean Jaccard while visible {np.mean(scores):.3f} over {len(scores)} frames")
+    print("losses:", dict(reasons) or "none")
+    print(f"claimed below J {args.bad}:", ", ".join(f"{a}-{b}" for a, b in spans(bad)) or "none")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
