@@ -39,6 +39,8 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "motion_model": "homography",
     "instrument_masking": False,
     "refind_deformable": False,
+    "track_min_blocks": 0.0,
+    "refind_align_tight": False,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -171,6 +173,21 @@ class TrackerConfig:
     deform_stiffness: float = 0.03
 
     # --- 4. failure detection -----------------------------------------------------------------
+    #: tracking fails when the AC, warped back by the fitted motion into the frame its track
+    #: started in, no longer looks as it did there: fewer than this share of its uncovered blocks
+    #: (refind_block px, NCC >= refind_block_ncc) match, in track_check_patience checks in a row
+    #: (0 = off). Instrument pixels (of both frames) are left out; with fewer than
+    #: track_check_min_tiles blocks left there is no verdict (a re-find's check needs as many).
+    #: Off: on the real-texture scenes (seed 0, 300 frames, 25 fps, two runs, 21 Dec; measured
+    #: while place_checked still aligned every re-find) 0.7 with patience 2 cut the frames claimed
+    #: below J 0.7 on held-out real3 from 78 and 0 to 1 and 0, real4 from 0 and 20 to 2 and 0, but
+    #: real1's fine texture decorrelates under its deformation and its mean J while visible went
+    #: from 0.51-0.63 to 0.34-0.56 (docs/results.md, 21 Dec)
+    track_min_blocks: float = 0.0
+    #: the appearance check runs every this many frames of a track (1 = every frame)
+    track_check_interval: int = 1
+    track_check_patience: int = 1
+    track_check_min_tiles: int = 4
     #: tracking fails when live trackers fall below this fraction of those initialized
     min_live_fraction: float = 0.8
     #: tracking fails when the trackers still seen (not covered by an instrument: occluded ones do
@@ -273,6 +290,12 @@ class TrackerConfig:
     #: appearance check of the predicted AC: blocks of this size (processed px) whose NCC with the
     #: last good frame is at least scene_block_ncc; at least scene_min_matched of them
     scene_block: int = 16
+    #: realtime: a re-claim by the scene's motion passes the same check as a re-find
+    #: (refind_align_tight: place_checked with the last good frame's patch, the scene's homography
+    #: the first guess), on top of the scene_block test. Chosen with refind_align_tight (its
+    #: figures): without it (the tight path checked alone, two runs) held-out real4 kept its
+    #: 42 frames claimed below J 0.7 and F1@0.8 0.34-0.35
+    scene_align: bool = True
     scene_block_ncc: float = 0.7
     scene_min_matched: float = 0.5
     reinit_ransac_threshold: float = 4.0  #: homography re-initialization, px
@@ -314,6 +337,16 @@ class TrackerConfig:
     #: and davinci tools) scored at most 0.40; the true AC 0.63-1.0 on real1 (its fine texture
     #: decorrelates most under the deformation), 0.94-1.0 on real2; 0.8 lost 4 of real1's 11 finds
     refind_block: int = 12
+    #: realtime: a re-find by the tight homography is claimed only when it passes the deformed
+    #: re-find's block check (refind_min_blocks; the frame's instruments left out): where its
+    #: homography puts it, else where aligning the template's patch from that homography puts it
+    #: (softtrack.reinit.place_checked; thesis: its homography's AC is claimed as it is). With it
+    #: and scene_align, on the real-texture scenes (seed 0, 300 frames, 25 fps, two runs each, 21
+    #: Dec, docs/results.md) the frames claimed below J 0.7 over real1-4 and exp2/3/5 fell from
+    #: 218-313 to 83-92 a run, F1@0.8 strict held-out real4 0.35 -> 0.68-0.69, tuning real2 0.49 ->
+    #: 0.72-0.81; costs: real1's mean J while visible 0.58-0.64 -> 0.40-0.52 (true re-finds refused),
+    #: exp2's F1@0.8 0.86 -> 0.78; held-out real3 0.70-0.71 -> 0.53-0.69
+    refind_align_tight: bool = True
     refind_block_ncc: float = 0.7
     refind_min_blocks: float = 0.7
     #: realtime: an AC found again (re-initialization, scene recovery) is refused when its area is
@@ -422,6 +455,10 @@ class TrackerConfig:
                 and 0 < self.refind_block_ncc <= 1 and 0 < self.refind_min_blocks <= 1):
             raise ValueError("need refind_ransac_fraction > 0, refind_min_inliers >= 2, refind_block >= 4, "
                              "refind_block_ncc and refind_min_blocks in (0, 1]")
+        if not (0 <= self.track_min_blocks <= 1 and self.track_check_interval >= 1
+                and self.track_check_patience >= 1 and self.track_check_min_tiles >= 1):
+            raise ValueError("need track_min_blocks in [0, 1], track_check_interval, track_check_patience "
+                             "and track_check_min_tiles >= 1")
         if self.catchup_max_stride < 1:
             raise ValueError(f"catchup_max_stride must be 1 (every frame) or more, not {self.catchup_max_stride}")
         if not all(0 <= getattr(self, k) < 1 for k in ("instrument_opening", "instrument_min_area",

@@ -47,6 +47,9 @@ class Patch:
 
     gray: np.ndarray  #: uint8 crop
     origin: np.ndarray  #: (x0, y0) of the crop in the template frame's processed pixels
+    #: uint8, the same crop of that frame's instrument mask (nonzero: an instrument, whose pixels
+    #: an appearance check does not compare); None: none known
+    exclude: Optional[np.ndarray] = None
 
     def to_patch(self, points: np.ndarray) -> np.ndarray:
         """Template-frame points in the crop's pixels."""
@@ -75,21 +78,22 @@ class Template:
 
 def make_template(features: FeatureSet, polygon: np.ndarray, frame: int, source: str,
                   config: TrackerConfig, reliability: float = 1.0, hops: int = 0,
-                  gray: Optional[np.ndarray] = None) -> Template:
+                  gray: Optional[np.ndarray] = None, instruments: Optional[np.ndarray] = None) -> Template:
     """A template of ``polygon``'s AC; with ``gray`` (that frame's processed gray image) it
-    keeps the AC's appearance too (:func:`crop_patch`)."""
+    keeps the AC's appearance too (:func:`crop_patch`; ``instruments``: that frame's mask)."""
     kept = features.strongest(config.max_template_features)
     poly = np.asarray(polygon, np.float64).copy()
     return Template(features=kept, polygon=poly, frame=frame,
                     source=source, reliability=reliability,
                     mean_top_response=features.mean_top_response(config.response_top_n), hops=hops,
-                    patch=None if gray is None else crop_patch(gray, poly, config.lk_window))
+                    patch=None if gray is None else crop_patch(gray, poly, config.lk_window, instruments))
 
 
-def crop_patch(gray: np.ndarray, polygon: np.ndarray, window: int) -> Optional[Patch]:
-    """The crop of ``gray`` around ``polygon``: its bounding box grown by ``_PATCH_MARGIN`` of the
-    AC's size and by ``window`` (a Lucas-Kanade window) px, inside the image; None when the
-    polygon lies outside it."""
+def crop_patch(gray: np.ndarray, polygon: np.ndarray, window: int,
+               instruments: Optional[np.ndarray] = None) -> Optional[Patch]:
+    """The crop of ``gray`` (and of its ``instruments`` mask) around ``polygon``: its bounding box
+    grown by ``_PATCH_MARGIN`` of the AC's size and by ``window`` (a Lucas-Kanade window) px,
+    inside the image; None when the polygon lies outside it."""
     h, w = gray.shape[:2]
     lo, hi = polygon.min(axis=0), polygon.max(axis=0)
     grow = _PATCH_MARGIN * float(np.sqrt(max(0.0, np.prod(hi - lo)))) + window
@@ -97,7 +101,9 @@ def crop_patch(gray: np.ndarray, polygon: np.ndarray, window: int) -> Optional[P
     x1, y1 = int(min(w, np.ceil(hi[0] + grow) + 1)), int(min(h, np.ceil(hi[1] + grow) + 1))
     if x1 - x0 < 8 or y1 - y0 < 8:
         return None
-    return Patch(gray=np.ascontiguousarray(gray[y0:y1, x0:x1]).copy(), origin=np.array([x0, y0], np.float64))
+    exclude = None if instruments is None else np.ascontiguousarray(instruments[y0:y1, x0:x1]).copy()
+    return Patch(gray=np.ascontiguousarray(gray[y0:y1, x0:x1]).copy(), origin=np.array([x0, y0], np.float64),
+                 exclude=exclude)
 
 
 class _RankedGroup:

@@ -30,12 +30,12 @@ from typing import List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry, motion_model
+from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import FeatureSet, norm_type, shi_tomasi_corners
-from softtrack.model_buffer import Template
+from softtrack.instruments import instrument_mask
+from softtrack.model_buffer import Patch, Template
 from softtrack.preprocess import Processed
-from softtrack.scene_motion import matched_block_fraction
 
 
 @dataclass
@@ -202,14 +202,14 @@ def features_inside(frame: FeatureSet, polygon: np.ndarray, shape: Tuple[int, in
 
 
 def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, config: TrackerConfig
-                   ) -> Tuple[Optional[np.ndarray], float, str, Optional[Template]]:
+                   ) -> Tuple[Optional[np.ndarray], float, str, Optional[Template], Optional[np.ndarray]]:
     """The polygon of the best template among the cluster's matches, mapped into the frame by its
-    RANSAC homography; its inlier fraction; "ok" or why not; that template.
+    RANSAC homography; its inlier fraction; "ok" or why not; that template; the homography.
 
     The best template has the most inliers, unless one fewer re-finds from the surgeon's drawing
     has at least ``fewer_hops_inlier_share`` of that count: its polygon carries fewer re-finds'
     errors (the surgeon's own, none)."""
-    candidates = []  # (hops, inliers, polygon, inlier fraction, template)
+    candidates = []  # (hops, inliers, polygon, inlier fraction, template, homography)
     reason = "no template had enough matches in the cluster"
     offset = 0
     for m in matches:
@@ -228,13 +228,13 @@ def _by_homography(matches: List[TemplateMatches], in_cluster: np.ndarray, confi
             reason = "implausible homography"
             continue
         candidates.append((m.template.hops, n_in, geometry.transform_points(h, m.template.polygon),
-                           n_in / float(sel.sum()), m.template))
+                           n_in / float(sel.sum()), m.template, h))
     if not candidates:
-        return None, 0.0, reason, None
+        return None, 0.0, reason, None, None
     most = max(c[1] for c in candidates)
     close = [c for c in candidates if c[1] >= config.fewer_hops_inlier_share * most]
-    _, _, poly, fraction, template = min(close, key=lambda c: (c[0], -c[1]))
-    return poly, fraction, "ok", template
+    _, _, poly, fraction, template, h = min(close, key=lambda c: (c[0], -c[1]))
+    return poly, fraction, "ok", template, h
 
 
 #: the appearance alignment follows at most this many corners of a template's patch, taken at
@@ -245,11 +245,12 @@ _ALIGN_SPACING = 4
 _ALIGN_FB = 1.0
 #: alignment passes: each starts from the affine map of the previous pass's alignments
 _ALIGN_PASSES = 2
-#: the blur before the block correlations (as the scene recovery's check, scene_motion)
-_VERIFY_SIGMA = 2.0
-#: the verification warps the frame back on a grid this coarse (px), interpolated in between:
-#: a deformable field is smooth, and evaluating it at every pixel of the patch cost ~4x as much
-_VERIFY_STEP = 2
+@dataclass
+class Aligned:
+    """An AC placed by aligning its appearance patch with a frame (:func:`align_from`)."""
+    polygon: np.ndarray  #: the AC in the frame (processed px)
+    score: float  #: share of its blocks that look as in the patch: the reliability index
+    aligned: int  #: the patch corners the motion was fitted to
 
 
 @dataclass
@@ -262,7 +263,8 @@ class DeformedFind:
 
 
 def refind_deformed(template: Template, template_points: np.ndarray, frame_points: np.ndarray,
-                    frame: Processed, config: TrackerConfig) -> Tuple[Optional[DeformedFind], str]:
+                    frame: Processed, config: TrackerConfig, instruments: Optional[np.ndarray] = None
+                    ) -> Tuple[Optional[DeformedFind], str]:
     """The AC of ``template`` in ``frame`` from the template's matches (``template_points`` ->
     ``frame_points``), on tissue that may have deformed since; (None, why) when not found.
 
@@ -291,14 +293,37 @@ def refind_deformed(template: Template, template_points: np.ndarray, frame_point
     h = np.vstack([m, [0.0, 0.0, 1.0]])
     if not geometry.is_plausible_quad_warp(h, template.polygon, config.max_area_change):
         return None, "implausible similarity"
-    ref_poly = patch.to_patch(template.polygon)
+    aligned, why = align_from(patch, template.polygon, h, frame, config, instruments)
+    if aligned is None:
+        return None, why
+    return DeformedFind(aligned.polygon, aligned.score, aligned.aligned, template), "ok"
+
+
+def align_from(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, frame: Processed,
+               config: TrackerConfig, instruments: Optional[np.ndarray] = None
+               ) -> Tuple[Optional[Aligned], str]:
+    """Steps 2-4 of :func:`refind_deformed` from ``h`` (the patch's frame -> ``frame``, a first
+    guess: a similarity of the matches, the tight path's homography or the scene's motion) for
+    the AC ``polygon`` of ``patch``'s frame: the patch
+    aligned with the frame, ``refind_motion_model`` fitted to the alignments, and the AC so moved
+    scored by its appearance (``instruments``: the frame's instrument pixels, not compared);
+    (None, why) when it cannot be placed or too little of it can be compared."""
+    if patch is None:
+        return None, "no appearance patch"
+    ref_polygon = np.asarray(polygon, np.float64)
+    size = float(np.sqrt(max(geometry.polygon_area(ref_polygon), 1.0)))
+    ref_poly = patch.to_patch(ref_polygon)
     inside = geometry.polygon_mask(ref_poly, patch.gray.shape)
+    if patch.exclude is not None:  # the template's own instruments are no part of its AC's look
+        inside = inside & cv2.bitwise_not(patch.exclude)
     corners = shi_tomasi_corners(patch.gray, _ALIGN_CORNERS, _ALIGN_SPACING, inside)
     need = max(config.min_homography_points, config.refind_min_inliers)
     if len(corners) < need:
         return None, "too little texture in the template"
     ref = cur = None
     for k in range(_ALIGN_PASSES):
+        # corners aligned onto an instrument are kept: dropping those on the instrument mask (its
+        # wide margin) took test_reinit_deformed's re-found AC from Jaccard 0.91 to 0.80
         aligned = align_patch(patch, corners, frame.gray, h, config)
         if aligned is None or len(aligned[0]) < need:
             return None, "appearance alignment failed"
@@ -309,25 +334,62 @@ def refind_deformed(template: Template, template_points: np.ndarray, frame_point
             a_next, _ = cv2.estimateAffine2D(ref, cur, method=cv2.RANSAC,
                                              ransacReprojThreshold=config.refind_ransac_fraction * size)
             h_next = None if a_next is None else np.vstack([a_next, [0.0, 0.0, 1.0]])
-            if h_next is None or not geometry.is_plausible_quad_warp(h_next, template.polygon,
+            if h_next is None or not geometry.is_plausible_quad_warp(h_next, ref_polygon,
                                                                      config.max_area_change):
                 break
             h = h_next
     motion = motion_model.fit(ref, cur, config.replace(motion_model=config.refind_motion_model))
     if motion is None:
         return None, "no motion fits the alignment"
-    polygon = motion.move_polygon(template.polygon)
+    moved = motion.move_polygon(ref_polygon)
     # a deformable motion is judged by what it does to the AC (is_fold_free: the same orientation,
     # simple, no fold anywhere over it) and by its area; its homography prior alone may be one
     # that is_plausible_quad_warp refuses, for the reason above
-    if not (motion_model.is_fold_free(motion, template.polygon, polygon) and (
-            geometry.is_plausible_quad_warp(motion.h, template.polygon, config.max_area_change)
-            if not motion.deformable else _area_within(polygon, template.polygon, config.max_area_change))):
+    if not (motion_model.is_fold_free(motion, ref_polygon, moved) and (
+            geometry.is_plausible_quad_warp(motion.h, ref_polygon, config.max_area_change)
+            if not motion.deformable else _area_within(moved, ref_polygon, config.max_area_change))):
         return None, "the fitted motion folds or changes the AC's size implausibly"
-    score, visible = appearance_agreement(patch, ref_poly, motion, frame.gray, config)
-    if visible < config.scene_min_visible:
-        return None, f"only {visible:.2f} of the AC in view"
-    return DeformedFind(polygon, score, int(motion.inliers.sum()), template), "ok"
+    found = appearance.agreement(patch, ref_poly, motion, frame.gray, config.refind_block,
+                                 config.refind_block_ncc, instruments)
+    if found.visible < config.scene_min_visible:
+        return None, f"only {found.visible:.2f} of the AC in view"
+    if found.tiles < config.track_check_min_tiles:
+        return None, f"only {found.tiles} blocks of the AC uncovered to compare"
+    return Aligned(moved, found.score, int(motion.inliers.sum())), "ok"
+
+
+def claim_share(config: TrackerConfig) -> float:
+    """The share of an AC's blocks that must match for a re-find checked by appearance to be
+    claimed."""
+    return max(config.refind_min_blocks, config.reliability_accept)
+
+
+def place_checked(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, frame: Processed,
+                  config: TrackerConfig, instruments: Optional[np.ndarray] = None
+                  ) -> Tuple[Optional[Aligned], str]:
+    """The AC ``polygon`` of ``patch``'s frame placed in ``frame`` by ``h`` when it looks there as
+    in the patch (:func:`claim_share` of its blocks; ``instruments`` left out), else by
+    :func:`align_from` when that one passes the same check; (None, why) when neither does.
+
+    The homography first: on the simulator's smooth texture (exp3, light smoke) the alignment
+    moved a re-found AC that the homography had placed at Jaccard 0.92-0.99 to 0.68-0.73 with
+    every block still matching; on real tissue deformed since (real1-4) the homography's AC
+    fails the check and the alignment places it."""
+    if patch is None:
+        return None, "no appearance patch"
+    ref_polygon = np.asarray(polygon, np.float64)
+    claim = claim_share(config)
+    rigid = appearance.agreement(patch, patch.to_patch(ref_polygon), motion_model.Motion(h, None), frame.gray,
+                                 config.refind_block, config.refind_block_ncc, instruments)
+    if (rigid.visible >= config.scene_min_visible and rigid.tiles >= config.track_check_min_tiles
+            and rigid.score >= claim):
+        return Aligned(geometry.transform_points(h, ref_polygon), rigid.score, 0), "ok"
+    aligned, why = align_from(patch, ref_polygon, h, frame, config, instruments)
+    if aligned is None:
+        return None, why
+    if aligned.score < claim:
+        return None, f"{aligned.score:.2f} of the blocks match (need {claim:.2f})"
+    return aligned, "ok"
 
 
 def _area_within(polygon: np.ndarray, reference: np.ndarray, factor: float) -> bool:
@@ -371,39 +433,12 @@ def appearance_agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray,
                          config: TrackerConfig) -> Tuple[float, float]:
     """(share of the AC's blocks where ``gray`` warped back into the template by ``motion`` looks
     as the template's patch, share of the AC in view). ``ref_poly``: the AC in patch px."""
-    ph, pw = patch.gray.shape
-    lo = np.floor(ref_poly.min(axis=0)).astype(int)
-    hi = np.ceil(ref_poly.max(axis=0)).astype(int)
-    x0, y0 = max(0, lo[0]), max(0, lo[1])
-    x1, y1 = min(pw, hi[0] + 1), min(ph, hi[1] + 1)
-    if x1 - x0 < 4 or y1 - y0 < 4:
-        return 0.0, 0.0
-    gx = np.arange(x0, x1 + _VERIFY_STEP, _VERIFY_STEP, dtype=np.float64)
-    gy = np.arange(y0, y1 + _VERIFY_STEP, _VERIFY_STEP, dtype=np.float64)
-    grid = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
-    coarse = motion.apply(grid + patch.origin).reshape(len(gy), len(gx), 2).astype(np.float32)
-    # the coarse map's nodes at (gx - x0) / step: resize's pixel-centre convention, undone by hand
-    u = (np.arange(x1 - x0, dtype=np.float32) / _VERIFY_STEP)[None, :].repeat(y1 - y0, axis=0)
-    v = (np.arange(y1 - y0, dtype=np.float32) / _VERIFY_STEP)[:, None].repeat(x1 - x0, axis=1)
-    full = cv2.remap(coarse, u, v, cv2.INTER_LINEAR)
-    back = cv2.remap(gray, full[..., 0], full[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=0)
-    h, w = gray.shape
-    in_view = ((full[..., 0] >= 0) & (full[..., 1] >= 0) & (full[..., 0] <= w - 1) & (full[..., 1] <= h - 1))
-    ac = geometry.polygon_mask(ref_poly - np.array([x0, y0]), (y1 - y0, x1 - x0)) > 0
-    area = int(ac.sum())
-    if area == 0:
-        return 0.0, 0.0
-    seen = ac & in_view
-    visible = float(seen.sum()) / area
-    a = cv2.GaussianBlur(patch.gray[y0:y1, x0:x1], (0, 0), _VERIFY_SIGMA).astype(np.float32)
-    b = cv2.GaussianBlur(back, (0, 0), _VERIFY_SIGMA).astype(np.float32)
-    score = matched_block_fraction(a, b, seen.astype(np.uint8), config.refind_block, config.refind_block_ncc)
-    return score, visible
+    found = appearance.agreement(patch, ref_poly, motion, gray, config.refind_block, config.refind_block_ncc)
+    return found.score, found.visible
 
 
-def _by_deformation(matches: List[TemplateMatches], frame: Processed, config: TrackerConfig
-                    ) -> Tuple[Optional[DeformedFind], str]:
+def _by_deformation(matches: List[TemplateMatches], frame: Processed, config: TrackerConfig,
+                    instruments: Optional[np.ndarray] = None) -> Tuple[Optional[DeformedFind], str]:
     """The first :func:`refind_deformed` find that may be claimed, trying the templates fewest
     re-finds from the drawing first (their polygons carry fewer re-finds' errors), then those
     with the most matches (all of them: the DBSCAN cluster of a small AC keeps few); (None, why
@@ -411,10 +446,10 @@ def _by_deformation(matches: List[TemplateMatches], frame: Processed, config: Tr
     15-100 ms here (real1/real2, load 10-17), so the search stops at the first claim rather than
     scoring every template."""
     reason = "no template with an appearance patch"
-    claim = max(config.refind_min_blocks, config.reliability_accept)
+    claim = claim_share(config)
     matches = [m for m in matches if m.template.patch is not None]
     for m in sorted(matches, key=lambda m: (m.template.hops, -len(m.frame_points))):
-        found, why = refind_deformed(m.template, m.template_points, m.frame_points, frame, config)
+        found, why = refind_deformed(m.template, m.template_points, m.frame_points, frame, config, instruments)
         if found is None:
             reason = why
         elif found.score < claim:
@@ -447,12 +482,24 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
     shape = frame.gray.shape
 
     if config.reinit_method == "homography":
-        poly, reliability, reason, source = (_by_homography(matches, in_cluster, config) if in_cluster.any()
-                                             else (None, 0.0, "no DBSCAN cluster", None))
+        poly, reliability, reason, source, h = (_by_homography(matches, in_cluster, config) if in_cluster.any()
+                                                else (None, 0.0, "no DBSCAN cluster", None, None))
         method = "homography"
+        # the frame's instruments, left out of the appearance checks (an instrument over the AC
+        # is not the AC looking different); margins capped by the AC's last known size
+        instruments = (instrument_mask(frame.color, config, np.sqrt(max(ac_area, 1.0)))
+                       if deformable and config.instrument_masking else None)
+        if poly is not None and deformable and config.refind_align_tight and source.patch is not None:
+            # the homography's AC is aligned and checked as a deformed re-find's: a tight
+            # homography of a few matches on deforming tissue placed ACs at Jaccard 0.5-0.8
+            found, why = place_checked(source.patch, source.polygon, h, frame, config, instruments)
+            if found is None:
+                poly, reason = None, f"the homography's AC does not look as its template: {why}"
+            elif found.aligned:
+                poly, reliability, method = found.polygon, found.score, "homography, aligned"
         if poly is None and deformable:
             # no one homography at the tight threshold: the tissue may have deformed meanwhile
-            found, why = _by_deformation(loose, frame, config)
+            found, why = _by_deformation(loose, frame, config, instruments)
             if found is not None:
                 poly, reliability, source, method = found.polygon, found.score, found.template, "deformed"
             else:

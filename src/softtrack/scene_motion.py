@@ -22,8 +22,10 @@ import cv2
 import numpy as np
 
 from softtrack import geometry
+from softtrack.appearance import matched_block_fraction
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
+from softtrack.model_buffer import crop_patch
 
 
 @dataclass
@@ -45,18 +47,6 @@ def _smooth(gray: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(gray, (0, 0), _SMOOTH_SIGMA).astype(np.float32)
 
 
-def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    """Zero-mean normalized cross-correlation of ``a`` and ``b`` over ``mask`` (-1..1; 0 if flat)."""
-    m = mask > 0
-    if m.sum() < 50:
-        return 0.0
-    x, y = a[m].astype(np.float64), b[m].astype(np.float64)
-    x -= x.mean()
-    y -= y.mean()
-    den = np.sqrt((x * x).sum() * (y * y).sum())
-    return float((x * y).sum() / den) if den > 1e-9 else 0.0
-
-
 class SceneMotion:
     def __init__(self, gray: np.ndarray, polygon: np.ndarray, config: TrackerConfig,
                  appearance=None, mask: Optional[np.ndarray] = None):
@@ -69,6 +59,10 @@ class SceneMotion:
         else:
             self.ref_smooth, self.h_appearance = _smooth(gray), np.eye(3)
         self.ref_polygon = polygon.copy()
+        #: the last good frame around the AC, its instruments (outside ``mask``) left out: what a
+        #: re-claim is aligned with (softtrack.reinit.align_from)
+        self.patch = crop_patch(gray, np.asarray(polygon, np.float64), config.lk_window,
+                                None if mask is None else cv2.bitwise_not(mask))
         pts = self._corners(gray, mask)
         self.ref_points, self.points = pts.copy(), pts.copy()
         self.prev = gray
@@ -171,21 +165,3 @@ def appearance_score(gray: np.ndarray, ref_smooth: np.ndarray, h: np.ndarray, ma
     sub_mask = mask[y0:y1, x0:x1].copy()
     sub_mask[warped < 0] = 0
     return matched_block_fraction(_smooth(gray[y0:y1, x0:x1]), warped, sub_mask, block, ncc_min)
-
-
-def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,
-                           ncc_min: float) -> float:
-    """Fraction of the ``block`` x ``block`` tiles (mostly inside ``mask``) where ``a`` and ``b``
-    correlate at ``ncc_min`` or better; 0 when no tile is inside."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return 0.0
-    tried = matched = 0
-    for y in range(ys.min(), ys.max() + 1, block):
-        for x in range(xs.min(), xs.max() + 1, block):
-            m = mask[y:y + block, x:x + block]
-            if np.count_nonzero(m) < 0.6 * block * block:
-                continue
-            tried += 1
-            matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
-    return matched / tried if tried else 0.0

@@ -25,10 +25,11 @@ from typing import Callable, Optional, Tuple
 import cv2
 import numpy as np
 
-from softtrack import geometry, motion_model
+from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
 from softtrack.instruments import covered_trackers, on_mask, tissue_mask
+from softtrack.model_buffer import Patch, crop_patch
 from softtrack.preprocess import Processed
 
 #: a frame's instrument mask, made once per frame by the caller: ``instruments(p)`` the wide one no
@@ -56,17 +57,29 @@ class Track:
     #: the same for every frame of one track (advance() returns copies): which track a kept frame
     #: of healthy tracking belongs to
     lineage: int = dataclasses.field(default_factory=lambda: next(_lineages))
+    #: the reference frame's processed gray image around the AC (None: made without the frame):
+    #: what the appearance check compares the AC with
+    ref_patch: Optional[Patch] = None
+    frames: int = 0  #: frames tracked since the track started
+    #: the last appearance check's result (None before one); failed checks in a row
+    appearance: Optional[appearance.Agreement] = None
+    failed_checks: int = 0
 
 
 def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max_trackers: int,
-                hops: int = 0) -> Track:
+                hops: int = 0, gray: Optional[np.ndarray] = None, window: int = 21,
+                instruments: Optional[np.ndarray] = None) -> Track:
     """A new track of at most ``max_trackers`` of ``points`` around ``polygon`` (its reference
-    frame is the current one)."""
+    frame is the current one, whose processed ``gray`` image the appearance check compares with,
+    without the pixels of its ``instruments`` mask; ``window``: the Lucas-Kanade window, the
+    patch's margin)."""
     pts = np.asarray(points, np.float32).reshape(-1, 2)
     if len(pts) > max_trackers:
         pts = pts[:max_trackers]
+    patch = None if gray is None else crop_patch(gray, np.asarray(polygon, np.float64), window, instruments)
     return Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(), n_started=len(pts),
-                 ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=reliability, hops=hops)
+                 ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=reliability, hops=hops,
+                 ref_patch=patch)
 
 
 def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
@@ -168,6 +181,24 @@ def piled_up(tr: Track, motion, polygon: np.ndarray, size: Tuple[int, int], conf
     return bool(np.linalg.norm(tr.points.mean(axis=0) - anchor) > delta)
 
 
+def looks_as_found(tr: Track, motion, p: Processed, instruments: Optional[np.ndarray],
+                   config: TrackerConfig) -> bool:
+    """The appearance stage: every ``track_check_interval`` frames, the share of the AC's blocks
+    that look, warped back by ``motion``, as in the track's reference frame (instrument pixels
+    left out; softtrack.appearance), kept in ``tr.appearance``. False once it has been below
+    ``track_min_blocks`` in ``track_check_patience`` checks in a row (fewer than
+    ``track_check_min_tiles`` blocks compared: no verdict)."""
+    if config.track_min_blocks <= 0 or tr.ref_patch is None or tr.frames % config.track_check_interval:
+        return True
+    found = appearance.agreement(tr.ref_patch, tr.ref_patch.to_patch(tr.ref_polygon), motion, p.gray,
+                                 config.refind_block, config.refind_block_ncc, instruments)
+    tr.appearance = found
+    if found.tiles < config.track_check_min_tiles:
+        return True
+    tr.failed_checks = tr.failed_checks + 1 if found.score < config.track_min_blocks else 0
+    return tr.failed_checks < config.track_check_patience
+
+
 def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int], margin: float) -> None:
     """Brings back the occluded trackers the instruments no longer cover, where the motion of
     the seen ones (``to_current``: reference frame -> this frame) puts them: as a replenished
@@ -232,6 +263,9 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         return None, polygon
     if piled_up(tr, motion, polygon, p.size, config):
         return None, "trackers piled on one side"
+    tr.frames += 1
+    if not looks_as_found(tr, motion, p, here, config):
+        return None, f"the AC no longer looks as where it was found ({tr.appearance.score:.2f} of its blocks)"
     live = len(tr.points)
     tr.polygon, tr.h = polygon, motion.h
     if len(tr.hidden_ref):

@@ -44,7 +44,7 @@ from softtrack.features import detect, make_detector
 from softtrack.instruments import covered_fraction, instrument_masks, tissue_mask
 from softtrack.model_buffer import ModelBuffer, make_template
 from softtrack.preprocess import Processed, feature_image, preprocess
-from softtrack.reinit import ReinitOutcome, reinitialize
+from softtrack.reinit import ReinitOutcome, place_checked, reinitialize
 from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
 from softtrack.track import Track, advance, corner_points, lk_params, start_track
@@ -187,9 +187,10 @@ class Tracker:
             raise geometry.PolygonError(
                 f"only {len(points)} trackable points inside the polygon: draw it over textured tissue, "
                 f"not over an instrument")
-        self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config, gray=p.gray))
+        self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config, gray=p.gray,
+                                                   instruments=self._instruments(p)))
         self._start_track(features.strongest(self.config.max_trackers).points
-                          if len(features) >= self.config.min_trackers else points, poly, 1.0)
+                          if len(features) >= self.config.min_trackers else points, poly, 1.0, p=p)
         self._prev = p
         self._phase = INIT  # the initial state, not a transition
         self._size, self._frame = size, 0  # only now: a refused init leaves the tracker un-initialized
@@ -350,10 +351,10 @@ class Tracker:
         self._prev = p
         if outcome.accepted:
             self._reinit_count += 1
-            self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops)
+            self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops, p=p)
             self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
                                                    "reinit", self.config, outcome.reliability, outcome.hops,
-                                                   gray=p.gray))
+                                                   gray=p.gray, instruments=self._instruments(p)))
             self._transition("found")
             return self._result(t0, claim=True)
         return self._result(t0, claim=False)
@@ -457,11 +458,21 @@ class Tracker:
             return False
         if not pred.accepted or not self._size_consistent(pred.polygon):
             return False
-        mask = geometry.polygon_mask(pred.polygon, p.gray.shape) & tissue_of_this_frame()
+        polygon, score = pred.polygon, pred.score
+        if self.config.scene_align:
+            # claimed only if it looks as in the last good frame block by block (as a deformed
+            # re-find must; this frame's instruments left out), where the scene's one homography
+            # puts it or, when the tissue has deformed meanwhile, where aligning puts it
+            found, _ = place_checked(self._scene.patch, self._scene.ref_polygon, self._scene.h, p, self.config,
+                                     self._instruments(p))
+            if found is None or not self._size_consistent(found.polygon):
+                return False
+            polygon, score = found.polygon, found.score
+        mask = geometry.polygon_mask(polygon, p.gray.shape) & tissue_of_this_frame()
         pts = corner_points(p.gray, mask, self.config.max_trackers)
         if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
             return False
-        self._start_track(pts, pred.polygon, pred.score, hops=self._scene_hops)
+        self._start_track(pts, polygon, score, hops=self._scene_hops, p=p)
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
@@ -505,8 +516,11 @@ class Tracker:
                 f"drawn with (bound {self.config.reacquire_max_area_change}x)")
 
     def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float,
-                     hops: int = 0) -> None:
-        self._track = start_track(points, polygon, reliability, self.config.max_trackers, hops)
+                     hops: int = 0, p: Optional[Processed] = None) -> None:
+        """A new track of ``points`` around ``polygon``, its reference frame ``p`` (the current one)."""
+        self._track = start_track(points, polygon, reliability, self.config.max_trackers, hops,
+                                  None if p is None else p.gray, self.config.lk_window,
+                                  None if p is None else self._instruments(p))
         self._last_area = geometry.polygon_area(polygon)
 
     def _step(self, p: Processed) -> bool:

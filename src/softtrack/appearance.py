@@ -1,0 +1,115 @@
+"""Does an AC look where a motion puts it as it looked where it was found?
+
+One check, used where the AC is found again (softtrack.reinit's deformed re-find) and while it is
+tracked (softtrack.track's appearance stage): the current frame is warped back into the frame the AC
+was taken from by the fitted motion (a homography or a deformable field), both are blurred, and the
+AC's ``block`` x ``block`` tiles are compared by normalized cross-correlation. The share of tiles
+that correlate at ``ncc_min`` or better is the score: 1 for an AC that is where the motion says, near
+the 0.2-0.4 of unrelated tissue for one that is not. Pixels an instrument covers now are left out
+(``exclude``), so a tool over the AC lowers the number of tiles compared, not the score.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from softtrack import geometry
+
+#: the blur before the block correlations (as the scene recovery's check, scene_motion)
+_SIGMA = 2.0
+#: the frame is warped back on a grid this coarse (px), interpolated in between: a deformable
+#: field is smooth, and evaluating it at every pixel of the patch cost ~4x as much
+_STEP = 2
+#: a tile is compared when at least this share of it is inside the AC, in view and uncovered
+_TILE_INSIDE = 0.6
+
+
+@dataclass(frozen=True)
+class Agreement:
+    score: float  #: share of the compared tiles that correlate at ncc_min or better (0 when none)
+    tiles: int  #: tiles compared
+    visible: float  #: share of the AC's area inside the current frame
+
+
+def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int, ncc_min: float,
+              exclude: Optional[np.ndarray] = None) -> Agreement:
+    """How much of the AC ``gray`` warped back by ``motion`` (patch frame -> ``gray``'s frame)
+    looks as in ``patch`` (a softtrack.model_buffer.Patch; ``ref_poly``: the AC in its pixels).
+    ``exclude``: a uint8 mask of ``gray``'s pixels not to compare (nonzero: an instrument); the
+    patch's own ``exclude`` is left out too."""
+    ph, pw = patch.gray.shape
+    lo = np.floor(ref_poly.min(axis=0)).astype(int)
+    hi = np.ceil(ref_poly.max(axis=0)).astype(int)
+    x0, y0 = max(0, lo[0]), max(0, lo[1])
+    x1, y1 = min(pw, hi[0] + 1), min(ph, hi[1] + 1)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return Agreement(0.0, 0, 0.0)
+    gx = np.arange(x0, x1 + _STEP, _STEP, dtype=np.float64)
+    gy = np.arange(y0, y1 + _STEP, _STEP, dtype=np.float64)
+    grid = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    coarse = motion.apply(grid + patch.origin).reshape(len(gy), len(gx), 2).astype(np.float32)
+    # the coarse map's nodes at (gx - x0) / step: resize's pixel-centre convention, undone by hand
+    u = (np.arange(x1 - x0, dtype=np.float32) / _STEP)[None, :].repeat(y1 - y0, axis=0)
+    v = (np.arange(y1 - y0, dtype=np.float32) / _STEP)[:, None].repeat(x1 - x0, axis=1)
+    full = cv2.remap(coarse, u, v, cv2.INTER_LINEAR)
+    back = cv2.remap(gray, full[..., 0], full[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0)
+    h, w = gray.shape
+    in_view = ((full[..., 0] >= 0) & (full[..., 1] >= 0) & (full[..., 0] <= w - 1) & (full[..., 1] <= h - 1))
+    ac = geometry.polygon_mask(ref_poly - np.array([x0, y0]), (y1 - y0, x1 - x0)) > 0
+    area = int(ac.sum())
+    if area == 0:
+        return Agreement(0.0, 0, 0.0)
+    seen = ac & in_view
+    visible = float(seen.sum()) / area
+    if exclude is not None:
+        covered = cv2.remap(exclude, full[..., 0], full[..., 1], cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        seen &= covered == 0
+    if patch.exclude is not None:
+        seen &= patch.exclude[y0:y1, x0:x1] == 0
+    a = cv2.GaussianBlur(patch.gray[y0:y1, x0:x1], (0, 0), _SIGMA).astype(np.float32)
+    b = cv2.GaussianBlur(back, (0, 0), _SIGMA).astype(np.float32)
+    matched, tiles = matched_tiles(a, b, seen.astype(np.uint8), block, ncc_min)
+    return Agreement(matched / tiles if tiles else 0.0, tiles, visible)
+
+
+def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):
+    """(tiles where ``a`` and ``b`` correlate at ``ncc_min`` or better, tiles compared): the
+    ``block`` x ``block`` tiles at least _TILE_INSIDE inside ``mask``."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0, 0
+    tried = matched = 0
+    for y in range(ys.min(), ys.max() + 1, block):
+        for x in range(xs.min(), xs.max() + 1, block):
+            m = mask[y:y + block, x:x + block]
+            if np.count_nonzero(m) < _TILE_INSIDE * block * block:
+                continue
+            tried += 1
+            matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
+    return matched, tried
+
+
+def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,
+                           ncc_min: float) -> float:
+    """Fraction of the ``block`` x ``block`` tiles (mostly inside ``mask``) where ``a`` and ``b``
+    correlate at ``ncc_min`` or better; 0 when no tile is inside."""
+    matched, tiles = matched_tiles(a, b, mask, block, ncc_min)
+    return matched / tiles if tiles else 0.0
+
+
+def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """Zero-mean normalized cross-correlation of ``a`` and ``b`` over ``mask`` (-1..1; 0 if flat)."""
+    m = mask > 0
+    if m.sum() < 50:
+        return 0.0
+    x, y = a[m].astype(np.float64), b[m].astype(np.float64)
+    x -= x.mean()
+    y -= y.mean()
+    den = np.sqrt((x * x).sum() * (y * y).sum())
+    return float((x * y).sum() / den) if den > 1e-9 else 0.0
