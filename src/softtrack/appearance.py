@@ -33,6 +33,13 @@ class Agreement:
     score: float  #: share of the compared tiles that correlate at ncc_min or better (0 when none)
     tiles: int  #: tiles compared
     visible: float  #: share of the AC's area inside the current frame
+    #: tiles that would be compared if no instrument covered any (inside the AC and in view)
+    possible: int = 0
+
+    @property
+    def compared(self) -> float:
+        """The share of the AC's tiles in view that were compared (the others are covered)."""
+        return self.tiles / self.possible if self.possible else 0.0
 
 
 def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int, ncc_min: float,
@@ -66,6 +73,7 @@ def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int,
         return Agreement(0.0, 0, 0.0)
     seen = ac & in_view
     visible = float(seen.sum()) / area
+    possible = count_tiles(seen, block)
     if exclude is not None:
         covered = cv2.remap(exclude, full[..., 0], full[..., 1], cv2.INTER_NEAREST,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -75,7 +83,16 @@ def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int,
     a = cv2.GaussianBlur(patch.gray[y0:y1, x0:x1], (0, 0), _SIGMA).astype(np.float32)
     b = cv2.GaussianBlur(back, (0, 0), _SIGMA).astype(np.float32)
     matched, tiles = matched_tiles(a, b, seen.astype(np.uint8), block, ncc_min)
-    return Agreement(matched / tiles if tiles else 0.0, tiles, visible)
+    return Agreement(matched / tiles if tiles else 0.0, tiles, visible, possible)
+
+
+def count_tiles(mask: np.ndarray, block: int) -> int:
+    """How many ``block`` x ``block`` tiles :func:`matched_tiles` would compare over ``mask``."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0
+    return sum(np.count_nonzero(mask[y:y + block, x:x + block]) >= _TILE_INSIDE * block * block
+               for y in range(ys.min(), ys.max() + 1, block) for x in range(xs.min(), xs.max() + 1, block))
 
 
 def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):

@@ -337,6 +337,16 @@ class TrackerConfig:
     #: and davinci tools) scored at most 0.40; the true AC 0.63-1.0 on real1 (its fine texture
     #: decorrelates most under the deformation), 0.94-1.0 on real2; 0.8 lost 4 of real1's 11 finds
     refind_block: int = 12
+    #: a re-find's appearance check must compare at least this share of the AC's blocks in view
+    #: (those no instrument covers); with fewer the re-find is not claimed. On real1 (frame 39,
+    #: an instrument over 44 % of the AC) a tight homography 1.9x the AC's size, fitted to the
+    #: matches of its uncovered side, passed the check on 8 of its 68 blocks (0.88 matched; all
+    #: 68 compared: 0.38) and stayed valid at J 0.48-0.57 for 100 frames. With 0.3 (and the
+    #: instruments left out by the mask that covers trackers, not the wider seeding one) it is
+    #: refused (22 blocks compared, 0.64), and over real1-4 and exp2/3/5 (25 fps, 21 Dec) the
+    #: frames claimed below J 0.7 were 101 and 72 in two runs, against 83, 92 and 277 without
+    #: (docs/results.md)
+    refind_min_compared: float = 0.3
     #: realtime: a re-find by the tight homography is claimed only when it passes the deformed
     #: re-find's block check (refind_min_blocks; the frame's instruments left out): where its
     #: homography puts it, else where aligning the template's patch from that homography puts it
@@ -452,9 +462,10 @@ class TrackerConfig:
             raise ValueError(f"refind_motion_model must be one of {', '.join(MOTION_MODELS)}, not "
                              f"{self.refind_motion_model!r}")
         if not (self.refind_ransac_fraction > 0 and self.refind_min_inliers >= 2 and self.refind_block >= 4
-                and 0 < self.refind_block_ncc <= 1 and 0 < self.refind_min_blocks <= 1):
+                and 0 < self.refind_block_ncc <= 1 and 0 < self.refind_min_blocks <= 1
+                and 0 <= self.refind_min_compared <= 1):
             raise ValueError("need refind_ransac_fraction > 0, refind_min_inliers >= 2, refind_block >= 4, "
-                             "refind_block_ncc and refind_min_blocks in (0, 1]")
+                             "refind_block_ncc and refind_min_blocks in (0, 1], refind_min_compared in [0, 1]")
         if not (0 <= self.track_min_blocks <= 1 and self.track_check_interval >= 1
                 and self.track_check_patience >= 1 and self.track_check_min_tiles >= 1):
             raise ValueError("need track_min_blocks in [0, 1], track_check_interval, track_check_patience "

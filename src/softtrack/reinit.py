@@ -33,7 +33,7 @@ import numpy as np
 from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import FeatureSet, norm_type, shi_tomasi_corners
-from softtrack.instruments import instrument_mask
+from softtrack.instruments import instrument_masks
 from softtrack.model_buffer import Patch, Template
 from softtrack.preprocess import Processed
 
@@ -353,9 +353,15 @@ def align_from(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, frame
                                  config.refind_block_ncc, instruments)
     if found.visible < config.scene_min_visible:
         return None, f"only {found.visible:.2f} of the AC in view"
-    if found.tiles < config.track_check_min_tiles:
-        return None, f"only {found.tiles} blocks of the AC uncovered to compare"
+    if not enough_compared(found, config):
+        return None, f"only {found.tiles} of the AC's {found.possible} blocks uncovered to compare"
     return Aligned(moved, found.score, int(motion.inliers.sum())), "ok"
+
+
+def enough_compared(found: appearance.Agreement, config: TrackerConfig) -> bool:
+    """Whether an appearance check saw enough of the AC to vouch for it: at least
+    ``track_check_min_tiles`` blocks and ``refind_min_compared`` of those in view."""
+    return found.tiles >= max(config.track_check_min_tiles, config.refind_min_compared * found.possible)
 
 
 def claim_share(config: TrackerConfig) -> float:
@@ -381,8 +387,7 @@ def place_checked(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, fr
     claim = claim_share(config)
     rigid = appearance.agreement(patch, patch.to_patch(ref_polygon), motion_model.Motion(h, None), frame.gray,
                                  config.refind_block, config.refind_block_ncc, instruments)
-    if (rigid.visible >= config.scene_min_visible and rigid.tiles >= config.track_check_min_tiles
-            and rigid.score >= claim):
+    if rigid.visible >= config.scene_min_visible and enough_compared(rigid, config) and rigid.score >= claim:
         return Aligned(geometry.transform_points(h, ref_polygon), rigid.score, 0), "ok"
     aligned, why = align_from(patch, ref_polygon, h, frame, config, instruments)
     if aligned is None:
@@ -485,9 +490,9 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
         poly, reliability, reason, source, h = (_by_homography(matches, in_cluster, config) if in_cluster.any()
                                                 else (None, 0.0, "no DBSCAN cluster", None, None))
         method = "homography"
-        # the frame's instruments, left out of the appearance checks (an instrument over the AC
-        # is not the AC looking different); margins capped by the AC's last known size
-        instruments = (instrument_mask(frame.color, config, np.sqrt(max(ac_area, 1.0)))
+        # the frame's instruments (the mask that covers trackers), left out of the appearance
+        # checks: an instrument over the AC is not the AC looking different
+        instruments = (instrument_masks(frame.color, config, np.sqrt(max(ac_area, 1.0)))[0]
                        if deformable and config.instrument_masking else None)
         if poly is not None and deformable and config.refind_align_tight and source.patch is not None:
             # the homography's AC is aligned and checked as a deformed re-find's: a tight

@@ -22,7 +22,7 @@ import numpy as np
 from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector
-from softtrack.instruments import instrument_mask, off_instruments, tissue_mask
+from softtrack.instruments import instrument_mask, instrument_masks, off_instruments, tissue_mask
 from softtrack.model_buffer import Template, make_template
 from softtrack.preprocess import Processed, feature_image
 from softtrack.priority import lower_current_thread
@@ -50,14 +50,14 @@ def template_from_frame(detector, p: Processed, polygon: np.ndarray, frame: int,
                         config: TrackerConfig, hops: int = 0) -> Optional[Template]:
     """A tracking frame's template: the features inside the AC (``hops`` re-finds from the drawing)."""
     # an instrument's features would match the instrument wherever it is later
-    instruments = (instrument_mask(p.color, config, np.sqrt(geometry.polygon_area(polygon)))
-                   if config.instrument_masking else None)
-    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(p.color, config, instruments)
+    covering, wide = (instrument_masks(p.color, config, np.sqrt(geometry.polygon_area(polygon)))
+                      if config.instrument_masking else (None, None))
+    inside = geometry.polygon_mask(polygon, p.gray.shape) & tissue_mask(p.color, config, wide)
     features = detect(detector, feature_image(p, config), inside, config.max_template_features)
     if len(features) < config.min_trackers:
         return None
     return make_template(features, polygon, frame, "tracking", config, hops=hops, gray=p.gray,
-                         instruments=instruments)
+                         instruments=covering)
 
 
 def trackers_off_instruments(outcome: ReinitOutcome, color: np.ndarray, config: TrackerConfig,
@@ -215,17 +215,17 @@ class ReinitWorker:
         cfg = self.config
         features = detect(detector, feature_image(p, cfg), None, cfg.max_frame_features)
         outcome = reinitialize(p, features, templates, area, cfg)
-        instruments = None
+        covering = wide = None
         if outcome.accepted and cfg.instrument_masking:  # margins capped by the size of the AC found
-            instruments = instrument_mask(p.color, cfg, np.sqrt(geometry.polygon_area(outcome.polygon)))
-        outcome = trackers_off_instruments(outcome, p.color, cfg, instruments)
+            covering, wide = instrument_masks(p.color, cfg, np.sqrt(geometry.polygon_area(outcome.polygon)))
+        outcome = trackers_off_instruments(outcome, p.color, cfg, wide)
         track, frame_at, gray_at = None, frame, p.gray
         if outcome.accepted:
             outcome.template = make_template(outcome.tracker_features, outcome.polygon, frame,
                                              "reinit", cfg, outcome.reliability, outcome.hops, gray=p.gray,
-                                             instruments=instruments)
+                                             instruments=covering)
             track = start_track(outcome.tracker_points, outcome.polygon, outcome.reliability,
-                                cfg.max_trackers, outcome.hops, p.gray, cfg.lk_window, instruments)
+                                cfg.max_trackers, outcome.hops, p.gray, cfg.lk_window, covering)
             track, frame_at, gray_at, _, why = self._catch_up(track, frame_at, gray_at, generation, lk)
             if track is None:
                 outcome = ReinitOutcome(None, outcome.reliability, why)

@@ -49,20 +49,22 @@ def _smooth(gray: np.ndarray) -> np.ndarray:
 
 class SceneMotion:
     def __init__(self, gray: np.ndarray, polygon: np.ndarray, config: TrackerConfig,
-                 appearance=None, mask: Optional[np.ndarray] = None):
+                 appearance=None, mask: Optional[np.ndarray] = None,
+                 instruments: Optional[np.ndarray] = None):
         """Follows the scene from ``gray`` (the last good frame, AC ``polygon``). ``appearance`` =
         (an earlier healthy frame, homography from it to ``gray``) is what the AC is compared with:
-        in the last good frame an occluder may already be over the AC."""
+        in the last good frame an occluder may already be over the AC. ``mask``: where corners
+        may be taken; ``instruments``: the instrument pixels of ``gray``, which a re-claim's
+        check (``patch``) leaves out."""
         self.config = config
         if appearance is not None:
             self.ref_smooth, self.h_appearance = _smooth(appearance[0]), appearance[1]
         else:
             self.ref_smooth, self.h_appearance = _smooth(gray), np.eye(3)
         self.ref_polygon = polygon.copy()
-        #: the last good frame around the AC, its instruments (outside ``mask``) left out: what a
-        #: re-claim is aligned with (softtrack.reinit.align_from)
-        self.patch = crop_patch(gray, np.asarray(polygon, np.float64), config.lk_window,
-                                None if mask is None else cv2.bitwise_not(mask))
+        #: the last good frame around the AC, its instruments left out: what a re-claim is checked
+        #: and aligned with (softtrack.reinit.place_checked)
+        self.patch = crop_patch(gray, np.asarray(polygon, np.float64), config.lk_window, instruments)
         pts = self._corners(gray, mask)
         self.ref_points, self.points = pts.copy(), pts.copy()
         self.prev = gray

@@ -264,7 +264,7 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     if piled_up(tr, motion, polygon, p.size, config):
         return None, "trackers piled on one side"
     tr.frames += 1
-    if not looks_as_found(tr, motion, p, here, config):
+    if not looks_as_found(tr, motion, p, None if instruments is None else instruments(p, covering=True), config):
         return None, f"the AC no longer looks as where it was found ({tr.appearance.score:.2f} of its blocks)"
     live = len(tr.points)
     tr.polygon, tr.h = polygon, motion.h

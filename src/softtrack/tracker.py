@@ -188,7 +188,7 @@ class Tracker:
                 f"only {len(points)} trackable points inside the polygon: draw it over textured tissue, "
                 f"not over an instrument")
         self.buffer.set_surgeon(make_template(features, poly, 0, "surgeon", self.config, gray=p.gray,
-                                                   instruments=self._instruments(p)))
+                                                   instruments=self._instruments(p, covering=True)))
         self._start_track(features.strongest(self.config.max_trackers).points
                           if len(features) >= self.config.min_trackers else points, poly, 1.0, p=p)
         self._prev = p
@@ -302,7 +302,8 @@ class Tracker:
                     self._scene = SceneMotion(self._prev.gray, last_good, self.config,
                                               appearance=self._clean_appearance(track, last_h),
                                               mask=tissue_mask(self._prev.color, self.config,
-                                                               self._instruments(self._prev)))
+                                                               self._instruments(self._prev)),
+                                              instruments=self._instruments(self._prev, covering=True))
                 self._healthy.clear()
             elif before == REINIT and event == "unseen":
                 self._cancel_reinit()
@@ -354,7 +355,7 @@ class Tracker:
             self._start_track(outcome.tracker_points, outcome.polygon, outcome.reliability, outcome.hops, p=p)
             self.buffer.offer_reinit(make_template(outcome.tracker_features, outcome.polygon, self._frame,
                                                    "reinit", self.config, outcome.reliability, outcome.hops,
-                                                   gray=p.gray, instruments=self._instruments(p)))
+                                                   gray=p.gray, instruments=self._instruments(p, covering=True)))
             self._transition("found")
             return self._result(t0, claim=True)
         return self._result(t0, claim=False)
@@ -464,7 +465,7 @@ class Tracker:
             # re-find must; this frame's instruments left out), where the scene's one homography
             # puts it or, when the tissue has deformed meanwhile, where aligning puts it
             found, _ = place_checked(self._scene.patch, self._scene.ref_polygon, self._scene.h, p, self.config,
-                                     self._instruments(p))
+                                     self._instruments(p, covering=True))
             if found is None or not self._size_consistent(found.polygon):
                 return False
             polygon, score = found.polygon, found.score
@@ -520,7 +521,7 @@ class Tracker:
         """A new track of ``points`` around ``polygon``, its reference frame ``p`` (the current one)."""
         self._track = start_track(points, polygon, reliability, self.config.max_trackers, hops,
                                   None if p is None else p.gray, self.config.lk_window,
-                                  None if p is None else self._instruments(p))
+                                  None if p is None else self._instruments(p, covering=True))
         self._last_area = geometry.polygon_area(polygon)
 
     def _step(self, p: Processed) -> bool:

@@ -119,9 +119,33 @@ def test_tracking_can_check_that_the_ac_looks_as_where_its_track_started(templat
     assert looks_as_found(quiet, Motion(off, None), p0, None, CFG) and quiet.appearance is None
 
 
+def test_an_ac_mostly_hidden_is_not_vouched_for_by_the_little_left(template):
+    """Under an instrument over most of it, the few blocks left may all match, yet they cannot
+    vouch for where the rest of the AC is (real1: a homography 1.9x the AC's size passed on 8 of
+    its 68 blocks): fewer than refind_min_compared of its blocks compared, it is not claimed."""
+    p0, t = template
+    poly = t.polygon
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    mask = np.zeros(p0.gray.shape, np.uint8)
+    x_cut = int(lo[0] + 0.7 * (hi[0] - lo[0]))  # all but the right 30 % of its width
+    mask[:, :x_cut] = 255
+    ref = t.patch.to_patch(poly)
+    left = appearance.agreement(t.patch, ref, Motion(np.eye(3), None), p0.gray, CFG.refind_block,
+                                CFG.refind_block_ncc, mask)
+    assert left.tiles >= CFG.track_check_min_tiles and left.score >= claim_share(CFG)
+    assert left.compared < CFG.refind_min_compared
+    found, why = place_checked(t.patch, poly, np.eye(3), p0, CFG, mask)
+    assert found is None and "blocks uncovered" in why
+    # the same AC with a third of it hidden is compared on enough of it
+    third = np.zeros_like(mask)
+    third[:, :int(lo[0] + 0.33 * (hi[0] - lo[0]))] = 255
+    found, why = place_checked(t.patch, poly, np.eye(3), p0, CFG, third)
+    assert found is not None, why
+
+
 @pytest.mark.parametrize("change", [dict(track_min_blocks=1.5), dict(track_min_blocks=-0.1),
                                     dict(track_check_interval=0), dict(track_check_patience=0),
-                                    dict(track_check_min_tiles=0)])
+                                    dict(track_check_min_tiles=0), dict(refind_min_compared=1.5)])
 def test_bad_appearance_check_parameters_are_refused(change):
     with pytest.raises(ValueError):
         TrackerConfig(**change)
