@@ -8,7 +8,9 @@ accumulated; DBSCAN on the matched frame points; the largest cluster; then eithe
   Jaccard(mask after opening, mask after erosion); the final contour is the new AC; or
 * ``homography`` (softtrack's realtime default): the template with the most RANSAC inliers among
   the cluster's matches maps its own AC polygon into the frame; the reliability index is that
-  template's inlier fraction.  The AC keeps the shape the surgeon drew.
+  template's inlier fraction.  The AC keeps the shape the surgeon drew. In realtime
+  (``refind_align_tight``) it is claimed only when it passes the block check below, there or where
+  aligning the template's appearance patch from that homography puts it (:func:`place_checked`).
 
 When no template's homography holds (tissue that deformed and moved while the AC was unseen: a
 tight threshold refuses the matches, and on a small AC the DBSCAN cluster keeps few of them), the

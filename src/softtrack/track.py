@@ -8,7 +8,8 @@ A :class:`Track` is the AC between two (re-)initializations: its trackers in the
     -> set aside the trackers an instrument covers (occluded, not lost) and those that left the view
     -> enough trackers left?
     -> fit the motion (softtrack.motion_model) and move the polygon
-    -> checks: a plausible warp, no fold, trackers not piled on one side
+    -> checks: a plausible warp, no fold, trackers not piled on one side (and, with
+       track_min_blocks, that the AC still looks as in the frame its track started in)
     -> bring back the trackers no instrument covers any more; replenish a thinned set
 
 It never changes the track it is given: it returns the next one, or None and the reason. The
