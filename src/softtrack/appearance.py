@@ -86,29 +86,31 @@ def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int,
     return Agreement(matched / tiles if tiles else 0.0, tiles, visible, possible)
 
 
-def count_tiles(mask: np.ndarray, block: int) -> int:
-    """How many ``block`` x ``block`` tiles :func:`matched_tiles` would compare over ``mask``."""
+def tiles_of(mask: np.ndarray, block: int):
+    """The ``block`` x ``block`` tiles over ``mask``'s bounding box that are at least
+    _TILE_INSIDE inside it, as (y, x, the mask's part) with (y, x) their top-left corner."""
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
-        return 0
-    return sum(np.count_nonzero(mask[y:y + block, x:x + block]) >= _TILE_INSIDE * block * block
-               for y in range(ys.min(), ys.max() + 1, block) for x in range(xs.min(), xs.max() + 1, block))
-
-
-def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):
-    """(tiles where ``a`` and ``b`` correlate at ``ncc_min`` or better, tiles compared): the
-    ``block`` x ``block`` tiles at least _TILE_INSIDE inside ``mask``."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return 0, 0
-    tried = matched = 0
+        return
     for y in range(ys.min(), ys.max() + 1, block):
         for x in range(xs.min(), xs.max() + 1, block):
             m = mask[y:y + block, x:x + block]
-            if np.count_nonzero(m) < _TILE_INSIDE * block * block:
-                continue
-            tried += 1
-            matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
+            if np.count_nonzero(m) >= _TILE_INSIDE * block * block:
+                yield y, x, m
+
+
+def count_tiles(mask: np.ndarray, block: int) -> int:
+    """How many tiles :func:`matched_tiles` would compare over ``mask``."""
+    return sum(1 for _ in tiles_of(mask, block))
+
+
+def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):
+    """(tiles where ``a`` and ``b`` correlate at ``ncc_min`` or better, tiles compared) over the
+    tiles of :func:`tiles_of`."""
+    tried = matched = 0
+    for y, x, m in tiles_of(mask, block):
+        tried += 1
+        matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
     return matched, tried
 
 

@@ -353,17 +353,21 @@ def align_from(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, frame
         return None, "the fitted motion folds or changes the AC's size implausibly"
     found = appearance.agreement(patch, ref_poly, motion, frame.gray, config.refind_block,
                                  config.refind_block_ncc, instruments)
-    if found.visible < config.scene_min_visible:
-        return None, f"only {found.visible:.2f} of the AC in view"
-    if not enough_compared(found, config):
-        return None, f"only {found.tiles} of the AC's {found.possible} blocks uncovered to compare"
+    why = too_little_seen(found, config)
+    if why:
+        return None, why
     return Aligned(moved, found.score, int(motion.inliers.sum())), "ok"
 
 
-def enough_compared(found: appearance.Agreement, config: TrackerConfig) -> bool:
-    """Whether an appearance check saw enough of the AC to vouch for it: at least
-    ``track_check_min_tiles`` blocks and ``refind_min_compared`` of those in view."""
-    return found.tiles >= max(config.track_check_min_tiles, config.refind_min_compared * found.possible)
+def too_little_seen(found: appearance.Agreement, config: TrackerConfig) -> str:
+    """Why an appearance check cannot vouch for the AC ("" when it can): less than
+    ``scene_min_visible`` of it in view, or fewer blocks compared than ``track_check_min_tiles``
+    and than ``refind_min_compared`` of those in view (the others covered)."""
+    if found.visible < config.scene_min_visible:
+        return f"only {found.visible:.2f} of the AC in view"
+    if found.tiles < max(config.track_check_min_tiles, config.refind_min_compared * found.possible):
+        return f"only {found.tiles} of the AC's {found.possible} blocks uncovered to compare"
+    return ""
 
 
 def claim_share(config: TrackerConfig) -> float:
@@ -389,7 +393,7 @@ def place_checked(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, fr
     claim = claim_share(config)
     rigid = appearance.agreement(patch, patch.to_patch(ref_polygon), motion_model.Motion(h, None), frame.gray,
                                  config.refind_block, config.refind_block_ncc, instruments)
-    if rigid.visible >= config.scene_min_visible and enough_compared(rigid, config) and rigid.score >= claim:
+    if not too_little_seen(rigid, config) and rigid.score >= claim:
         return Aligned(geometry.transform_points(h, ref_polygon), rigid.score, 0), "ok"
     aligned, why = align_from(patch, ref_polygon, h, frame, config, instruments)
     if aligned is None:
@@ -434,14 +438,6 @@ def align_patch(patch, corners: np.ndarray, gray: np.ndarray, h: np.ndarray, con
     ref = corners[ok].astype(np.float64) + patch.origin
     cur = geometry.transform_points(to_frame, nxt[ok])
     return ref, cur
-
-
-def appearance_agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray,
-                         config: TrackerConfig) -> Tuple[float, float]:
-    """(share of the AC's blocks where ``gray`` warped back into the template by ``motion`` looks
-    as the template's patch, share of the AC in view). ``ref_poly``: the AC in patch px."""
-    found = appearance.agreement(patch, ref_poly, motion, gray, config.refind_block, config.refind_block_ncc)
-    return found.score, found.visible
 
 
 def _by_deformation(matches: List[TemplateMatches], frame: Processed, config: TrackerConfig,
@@ -497,8 +493,9 @@ def reinitialize(frame: Processed, frame_features: FeatureSet, templates: Sequen
         instruments = (instrument_masks(frame.color, config, np.sqrt(max(ac_area, 1.0)))[0]
                        if deformable and config.instrument_masking else None)
         if poly is not None and deformable and config.refind_align_tight and source.patch is not None:
-            # the homography's AC is aligned and checked as a deformed re-find's: a tight
-            # homography of a few matches on deforming tissue placed ACs at Jaccard 0.5-0.8
+            # the homography's AC is checked as a deformed re-find's, and placed by aligning when
+            # it fails there: a tight homography of a few matches on deforming tissue placed ACs
+            # at Jaccard 0.5-0.8
             found, why = place_checked(source.patch, source.polygon, h, frame, config, instruments)
             if found is None:
                 poly, reason = None, f"the homography's AC does not look as its template: {why}"

@@ -231,7 +231,8 @@ def test_a_wrong_placement_does_not_pass_the_appearance_check(scene):
     """The appearance check is what gates a deformed re-find: the template's matches forced to
     a similarity that puts the AC where it is not (elsewhere in the frame, or on other tissue)
     are refused, whereas the true AC scores high."""
-    from softtrack.reinit import appearance_agreement, refind_deformed
+    from softtrack.appearance import agreement
+    from softtrack.reinit import refind_deformed
 
     frames, truths = scene
     cfg = TrackerConfig()
@@ -241,8 +242,8 @@ def test_a_wrong_placement_does_not_pass_the_appearance_check(scene):
     template = make_template(features, poly, 0, "surgeon", cfg, gray=p0.gray)
     claim = max(cfg.refind_min_blocks, cfg.reliability_accept)
     # the true place (undeformed frame): the check passes
-    assert appearance_agreement(template.patch, template.patch.to_patch(poly), Motion(np.eye(3), None),
-                                p0.gray, cfg)[0] >= claim
+    assert agreement(template.patch, template.patch.to_patch(poly), Motion(np.eye(3), None), p0.gray,
+                     cfg.refind_block, cfg.refind_block_ncc).score >= claim
     rng = np.random.default_rng(3)
     source = source_frame()
     targets = [preprocess(frames[-1], cfg)] + [preprocess(f, cfg) for f in other_tissue_frames(source)]
@@ -264,8 +265,8 @@ def test_a_wrong_placement_does_not_pass_the_appearance_check(scene):
         assert found is None or found.score < claim, f"trial {trial}: a wrong AC scored {found.score:.2f}"
         h_wrong = np.eye(3)
         h_wrong[:2, :2], h_wrong[:2, 2] = rot, where - rot @ centre
-        score, _ = appearance_agreement(template.patch, template.patch.to_patch(poly), Motion(h_wrong, None),
-                                        target.gray, cfg)
+        score = agreement(template.patch, template.patch.to_patch(poly), Motion(h_wrong, None), target.gray,
+                          cfg.refind_block, cfg.refind_block_ncc).score
         assert score < claim, f"trial {trial}: a wrong placement scored {score:.2f}"
         tried += 1
     assert tried == 40
