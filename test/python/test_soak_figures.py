@@ -88,6 +88,29 @@ def test_judge_fails_a_run_whose_valid_constraints_are_wrong():
     assert judge(healthy_summary(float("nan"), float("nan")), args) == []  # a scene without truth
 
 
+def test_judge_fails_a_last_window_with_too_few_valid_constraints_not_a_small_count_by_chance():
+    from softtrack.drivers.soak import binomial_cdf, judge, parser
+
+    args = parser().parse_args(["--min-valid-ratio", "0.3"])
+
+    def with_valid(first, last):
+        s = healthy_summary()
+        s["first_window"] = {**s["first_window"], "answered": first[1], "valid": first[0]}
+        s["last_window"] = {**s["last_window"], "answered": last[1], "valid": last[0]}
+        return judge(s, args)
+
+    assert abs(binomial_cdf(2, 10, 0.5) - 56 / 1024) < 1e-12
+    assert binomial_cdf(10, 10, 0.3) == pytest.approx(1.0)
+    # overload.test on a slow host (22 Dec 2026): 12 of 59 valid, then 1 of 56 by chance
+    assert with_valid((12, 59), (1, 56)) == []
+    # the AC never held in the last window, or held far less than 0.3x as often: a failure
+    for first, last in (((12, 59), (0, 56)), ((0, 59), (0, 56)), ((50, 60), (2, 60)),
+                        ((7000, 10000), (1500, 10000))):
+        fails = with_valid(first, last)
+        assert len(fails) == 1 and "valid constraints in the last window" in fails[0], (first, last)
+    assert with_valid((7000, 10000), (2300, 10000)) == []
+
+
 def test_an_unwritable_output_is_refused_before_the_run(tmp_path):
     """--json / --answers are checked before anything starts: one line and exit 2, not a
     traceback after half an hour with the run's figures lost."""

@@ -729,6 +729,35 @@ def tracker_books_difference(acc: dict) -> int:
             - processed_constraints_lost(acc))
 
 
+#: the last window's valid constraints fail the soak when so few would come this rarely (one-sided
+#: binomial probability) had their share of the answers been ``min_valid_ratio`` x the first window's
+VALID_DROP_P = 0.01
+
+
+def binomial_cdf(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p)."""
+    if p <= 0.0:
+        return 1.0
+    if p >= 1.0:
+        return 1.0 if k >= n else 0.0
+    return min(1.0, sum(math.exp(math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)
+                                 + i * math.log(p) + (n - i) * math.log1p(-p)) for i in range(0, min(k, n) + 1)))
+
+
+def too_few_valid(first: dict, last: dict, ratio: float) -> bool:
+    """Whether the last window's valid constraints are too few: none at all, or significantly fewer
+    (p < VALID_DROP_P) than ``ratio`` x the first window's share of valid answers would give. By
+    share of the answers, and as a count test: under 2x overload on a slow host a window has
+    50-70 answers and 5-25 valid ones (overload.test, 22 Dec 2026), where a fixed ratio of two such
+    counts failed the same code one run in three (valid 1 of 56 after 12 of 59)."""
+    if last["valid"] == 0:
+        return True  # the AC must be held at some time of a window in which it is visible
+    if not first["answered"] or not last["answered"]:
+        return False
+    share = ratio * first["valid"] / first["answered"]
+    return binomial_cdf(last["valid"], last["answered"], share) < VALID_DROP_P
+
+
 def judge(s: dict, args) -> List[str]:
     """The soak's criteria; each failure is one line.  Bounds are arguments (the CI version relaxes
     them): memory growth, latency p99 and the last window against the first, no unexpected error,
@@ -753,9 +782,10 @@ def judge(s: dict, args) -> List[str]:
         if not (l[q] <= args.latency_ratio * f[q] + slack):
             fails.append(f"{q} grew from the first window ({f[q]:.1f}) to the last ({l[q]:.1f}): more than "
                          f"x{args.latency_ratio} + {slack:.0f} ms")
-    if f["frames"] and l["valid"] < max(1, args.min_valid_ratio * f["valid"] * l["frames"] / f["frames"]):
-        fails.append(f"valid constraints in the last window: {l['valid']} of {l['frames']} frames (first "
-                     f"window {f['valid']} of {f['frames']})")
+    if f["frames"] and too_few_valid(f, l, args.min_valid_ratio):
+        fails.append(f"valid constraints in the last window: {l['valid']} of {l['answered']} answered (first "
+                     f"window {f['valid']} of {f['answered']}; bound: not significantly below "
+                     f"{args.min_valid_ratio:g}x the first window's share, p < {VALID_DROP_P:g})")
     for name, w in (("first", f), ("last", l)):
         # a valid constraint must be the right one: drift or a wrong re-initialization shows here
         j = w.get("jaccard_mean", float("nan"))
