@@ -4,13 +4,15 @@
 
     .venv/bin/softtrack simulate real2 --out /tmp/real2 --quiet
     .venv/bin/python tools/loss_reasons.py /tmp/real2 [--mode thesis] [--param KEY=VALUE] [--every 4]
+                                           [--fps 25]
 
 Prints one line per frame (every N-th with ``--every``): frame, visibility, the instrument's share
 of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or there is no truth) and,
 on the frame a tracking step failed, its reason (``Tracker.last_failure``). Then the mean Jaccard
 while visible (unclaimed frames 0), the count of each reason, and the spans of frames claimed below
-``--bad`` Jaccard (wrong ACs marked valid). Frames are fed as fast as they are tracked (no
-``--fps`` pacing as in ``softtrack track``), so the realtime mode's worker races them differently.
+``--bad`` Jaccard (wrong ACs marked valid) and their count. Frames are fed as fast as they are
+tracked unless ``--fps`` paces them as ``softtrack track`` does (25 for the scenes): the realtime
+mode's background worker races unpaced frames differently, so only paced figures are the CLI's.
 A diagnostic: it asserts nothing.
 """
 
@@ -20,6 +22,7 @@ import argparse
 import collections
 import json
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -49,6 +52,8 @@ def main(argv=None) -> int:
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--every", type=int, default=1, help="print every N-th frame (default 1)")
     p.add_argument("--bad", type=float, default=0.7, help="a claimed AC below this Jaccard is wrong")
+    p.add_argument("--fps", type=float, default=0.0,
+                   help="feed the frames at this rate, as softtrack track does (default 0: unpaced)")
     args = p.parse_args(argv)
     scene = Path(args.scene)
     try:
@@ -66,9 +71,14 @@ def main(argv=None) -> int:
         return 2
     tracker = Tracker(config)
     scores, reasons, bad = [], collections.Counter(), []
+    images = [cv2.imread(str(path)) for path in frames]  # read first: pacing must not wait on disk
+    start = time.perf_counter()
     try:
-        for i, (path, gt) in enumerate(zip(frames, truth)):
-            frame = cv2.imread(str(path))
+        for i, (frame, gt) in enumerate(zip(images, truth)):
+            if args.fps > 0:
+                wait = start + i / args.fps - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
             result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
             jac = None
             if gt["polygon"] and result.polygon is not None:
@@ -88,7 +98,8 @@ def main(argv=None) -> int:
         tracker.close()
     print(f"mean Jaccard while visible {np.mean(scores):.3f} over {len(scores)} frames")
     print("losses:", dict(reasons) or "none")
-    print(f"claimed below J {args.bad}:", ", ".join(f"{a}-{b}" for a, b in spans(bad)) or "none")
+    print(f"claimed below J {args.bad} ({len(bad)} frames):",
+          ", ".join(f"{a}-{b}" for a, b in spans(bad)) or "none")
     return 0
 
 

@@ -199,8 +199,12 @@ class TrackerConfig:
     #: with 0.35 the claimed ACs' Jaccard was 0.895-1.0 in three runs (F1@0.8 0.91-0.97, against
     #: 0.25 without it). On the real-texture tuning scenes it is a wash (mean Jaccard while visible,
     #: --fps 0: real1 0.70 -> 0.55, real2 0.42 -> 0.58; 0.25 gave 0.51 / 0.54): what fails there is
-    #: the re-find after tracking ends. No effect without instrument masking (min_live_fraction
-    #: already asks for more).
+    #: the re-find after tracking ends. Rechecked 22 Dec 2026 (docs/results.md, "Under the
+    #: instrument"; tools/loss_reasons.py --fps 25, two runs): 0.2 kept real1's AC where an
+    #: instrument covered 44 % of it (J 0.36-0.39 -> 0.56-0.66), but on held-out real4 it tracked
+    #: on and drifted below J 0.7 (frames below 0.7: 21/21 -> 36/15), and soak_short.test's
+    #: valid constraints fell from J 0.92/0.87 to 0.75/0.74: kept at 0.35. No effect without
+    #: instrument masking (min_live_fraction already asks for more).
     min_visible_fraction: float = 0.35
     #: tracking fails when the live trackers' centroid lies farther than
     #: delta = delta_area_factor * sqrt(AC area) + delta_frame_factor * frame diagonal

@@ -111,3 +111,44 @@ def test_suite_runs_simulate_track_baselines_and_evaluate(tmp_path, capsys):
     assert rerun.count(suite.SUITE_END_MARKER) == 1 and rerun.count("## Targets") == 1
     assert rerun.endswith("## Faults and soak\nhand-written figures\n")
 
+
+
+def test_summary_counts_the_frames_claimed_wrongly():
+    """An AC claimed below J 0.7, or claimed while the target is absent, is counted in
+    ``wrong_claims_07``; a right one, an unclaimed frame and a frame right at 0.8 are not."""
+    import numpy as np
+
+    from softtrack.evaluation.evaluate import evaluate
+    from softtrack.evaluation.records import GtFrame, OutFrame
+
+    square = np.array([[0, 0], [100, 0], [100, 100], [0, 100]], float)
+    half = np.array([[0, 0], [50, 0], [50, 100], [0, 100]], float)  # J 0.5 against the square
+    gt = {i: GtFrame(i, square, "SAV") for i in range(4)}
+    gt[4] = GtFrame(4, None, "OFV")
+    claims = {0: square, 1: half, 2: None, 3: square, 4: square}
+    out = {i: OutFrame(i, "tracking", p, None, None, 10, 5.0) for i, p in claims.items()}
+    summary = suite.summarize(evaluate(out, gt))
+    assert summary["wrong_claims_07"] == 2
+
+
+def test_suite_on_a_real_texture_scene_reports_its_wrong_claims(tmp_path, capsys):
+    """The README's real-scene command in short form (30 frames of real2, the fewest a real scene
+    has): the real-texture table, with the frames claimed wrongly, and the summary's count."""
+    from softtrack.cli import main
+    from softtrack.synthetic import data_dir
+
+    if not (data_dir() / "surgt_stereo").is_dir():
+        pytest.skip("../shared/data is not here")
+    markdown = tmp_path / "results.md"
+    status = main(["suite", "--out", str(tmp_path / "out"), "--frames", "30", "--scenarios", "real2",
+                   "--methods", "realtime", "--markdown", str(markdown)])
+    printed = capsys.readouterr().out
+    assert status == 0, printed
+    run = json.loads((tmp_path / "out" / "summary.json").read_text())["rows"]["real2"]["realtime"]
+    assert run["frames"] == 30 and isinstance(run["wrong_claims_07"], int) and 0 <= run["wrong_claims_07"] <= 30
+    text = markdown.read_text()
+    header = next(line for line in text.splitlines() if "best-homography bound" in line and line.startswith("|"))
+    row = next(line for line in text.splitlines() if line.startswith("| real2 | tuning | realtime |"))
+    columns = [c.strip() for c in header.strip("|").split("|")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[columns.index("claimed wrongly (J < 0.7 or absent), frames")] == str(run["wrong_claims_07"])

@@ -64,6 +64,8 @@ COVERED = {
     "make bench-pipeline": [f"{HERE}::test_make_bench_pipeline_on_a_short_scene"],
     ".venv/bin/softtrack bench": ["test/python/test_track_cli.py::test_bench_prints_median_and_p99"],
     "make bench-distance": [f"{HERE}::test_make_bench_distance_prints_median_and_p99"],
+    ".venv/bin/softtrack suite --scenarios real1,real2,real3,real4 --methods realtime": [
+        "test/python/test_eval_suite.py::test_suite_on_a_real_texture_scene_reports_its_wrong_claims"],
     "SOFTTRACK_DATA_MIRROR=URL make footage": [f"{HERE}::test_make_footage_from_a_mirror"],
 }
 

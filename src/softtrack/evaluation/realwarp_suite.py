@@ -121,7 +121,8 @@ def scenes_table(rows, scenes, methods, markdown=False) -> str:
     headers = ("scene", "split", "method", "best-homography bound", "mean J visible",
                "beats bound", "F1@0.8 strict", "F1@0.5 strict", "blackout recovery frames",
                "leave-view recovery frames", "claimed where instrument < half, %",
-               "TO/OFV claimed %", "ms median", "ms p99")
+               "TO/OFV claimed %", "claimed wrongly (J < 0.7 or absent), frames", "ms median",
+               "ms p99")
     body = []
     for scene in scenes:
         for method in methods:
@@ -139,7 +140,7 @@ def scenes_table(rows, scenes, methods, markdown=False) -> str:
                          {True: "yes", False: "no", None: "n/a"}[beats], fmt(r["f1_08_strict"]),
                          fmt(r["f1_05_strict"]), blackout, leave,
                          fmt(r["low_cover_claimed_pct"], 1), fmt(r["hidden_claimed_pct"], 1),
-                         fmt(r["ms_median"], 1), fmt(r["ms_p99"], 1)))
+                         fmt(r.get("wrong_claims_07")), fmt(r["ms_median"], 1), fmt(r["ms_p99"], 1)))
     return table(headers, body, markdown)
 
 

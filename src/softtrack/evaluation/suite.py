@@ -84,6 +84,9 @@ def summarize(result: dict) -> dict:
         "f1_05_thesis": detection["thesis"]["0.5"]["f1"],
         "f1_08_strict": detection["strict"]["0.8"]["f1"],
         "f1_08_thesis": detection["thesis"]["0.8"]["f1"],
+        # the worst failure for a robot: an AC claimed where it is not (below J 0.7, or claimed
+        # while the target is absent), i.e. the strict rule's false positives at 0.7
+        "wrong_claims_07": detection["strict"]["0.7"]["FP"],
         "hidden_frames": hidden["frames"], "hidden_claimed": hidden["claimed"],
         "hidden_claimed_pct": (None if not hidden["frames"]
                                else 100.0 * hidden["claimed"] / hidden["frames"]),
