@@ -304,12 +304,16 @@ def record(out: Path, gt, env, want_rviz: bool, args):
         time.sleep(1.0)
         with lock:
             n = len(answers)
+            played = len(arrivals)
         if want_rviz and not shot_taken and n > 0.4 * len(gt):
             shot = out / "rviz.png"
             subprocess.run(["import", "-window", "root", str(shot)], env=env, check=False)
             shot_taken = screenshot_is_not_blank(shot)
             log(f"rviz screenshot {'taken' if shot_taken else 'blank, retrying'}: {shot}")
-        still = still + 1 if n == last and n > 0 else 0
+        # answers have stopped coming only once the bag plays: before that (the gate keeps it
+        # paused while the tracker node warms up: 10.4 s on a host 4x slower than usual) the one
+        # answer may be the watchdog's "lost", and the run ended before the first frame was played
+        still = still + 1 if n == last and n > 0 and played > 0 else 0
         last = n
         if still >= 10:
             break
