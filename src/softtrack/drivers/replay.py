@@ -124,6 +124,11 @@ def read_into_page_cache(path: Path, available_bytes=None, max_share: float = 0.
     return time.perf_counter() - t0
 
 
+#: a run ends when no frame has played this long after it started: the bag gate (softtrack.ros.
+#: bag_gate) gives up after its ~timeout, 120 s, and keeps the bag paused
+NOT_PLAYED_S = 150.0
+
+
 def screenshot_is_not_blank(path: Path) -> bool:
     import cv2
 
@@ -299,6 +304,14 @@ def record(out: Path, gt, env, want_rviz: bool, args):
         rospy.Subscriber("/softtrack/overlay", Image, on_overlay, queue_size=5, buff_size=2 ** 24)
     start = time.time()
     shot_taken = False
+
+    def take_screenshot() -> bool:
+        shot = out / "rviz.png"
+        subprocess.run(["import", "-window", "root", str(shot)], env=env, check=False)
+        taken = screenshot_is_not_blank(shot)
+        log(f"rviz screenshot {'taken' if taken else 'blank, retrying'}: {shot}")
+        return taken
+
     last, still = -1, 0
     while time.time() - start < args.timeout:
         time.sleep(1.0)
@@ -306,17 +319,22 @@ def record(out: Path, gt, env, want_rviz: bool, args):
             n = len(answers)
             played = len(arrivals)
         if want_rviz and not shot_taken and n > 0.4 * len(gt):
-            shot = out / "rviz.png"
-            subprocess.run(["import", "-window", "root", str(shot)], env=env, check=False)
-            shot_taken = screenshot_is_not_blank(shot)
-            log(f"rviz screenshot {'taken' if shot_taken else 'blank, retrying'}: {shot}")
+            shot_taken = take_screenshot()
         # answers have stopped coming only once the bag plays: before that (the gate keeps it
         # paused while the tracker node warms up: 10.4 s on a host 4x slower than usual) the one
         # answer may be the watchdog's "lost", and the run ended before the first frame was played
         still = still + 1 if n == last and n > 0 and played > 0 else 0
         last = n
+        if not played and time.time() - start > NOT_PLAYED_S:
+            log(f"the bag has not played in {NOT_PLAYED_S:.0f} s (the pipeline never became ready: see the "
+                "bag gate's error above); ending the run")
+            break
         if still >= 10:
             break
+    if want_rviz and not shot_taken and last > 0:
+        # fewer answers than the trigger above (a slow host: 12 of 40 at host_reference_ms 17,
+        # 22 Dec): rviz still shows the last overlay
+        shot_taken = take_screenshot()
     if writer["w"] is not None:
         writer["w"].release()
     rospy.signal_shutdown("replay over")
