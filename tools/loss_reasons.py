@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from softtrack.config import TrackerConfig
+from softtrack.frames import wait_until_due
 from softtrack.geometry import polygon_jaccard
 from softtrack.track_cli import UserError, parse_params, read_polygon_file
 from softtrack.tracker import Tracker
@@ -71,14 +72,11 @@ def main(argv=None) -> int:
         return 2
     tracker = Tracker(config)
     scores, reasons, bad = [], collections.Counter(), []
-    images = [cv2.imread(str(path)) for path in frames]  # read first: pacing must not wait on disk
     start = time.perf_counter()
     try:
-        for i, (frame, gt) in enumerate(zip(images, truth)):
-            if args.fps > 0:
-                wait = start + i / args.fps - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
+        for i, (path, gt) in enumerate(zip(frames, truth)):
+            frame = cv2.imread(str(path))  # read as each comes, as softtrack track reads its folder
+            wait_until_due(start, i, args.fps)
             result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
             jac = None
             if gt["polygon"] and result.polygon is not None:

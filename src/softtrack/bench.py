@@ -98,20 +98,17 @@ MODES = {"realtime": ("realtime", {}), "templates": ("realtime", {"scene_recover
 
 def run_mode(frames, polygon, mode: str, fps: float, dark=None) -> dict:
     from softtrack.config import TrackerConfig
+    from softtrack.frames import wait_until_due
     from softtrack.tracker import Tracker
 
     preset, overrides = MODES[mode]
     tracker = Tracker(TrackerConfig.preset(preset, **overrides))
-    period = 1.0 / fps if fps > 0 else 0.0
     tracking, reinit, all_ms, claimed = [], [], [], [True]
     tracker.init(frames[0], polygon)
     start = time.perf_counter()
     n_reinit_start = 0
     for i, frame in enumerate(frames[1:], 1):
-        if period:
-            wait = start + i * period - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
+        wait_until_due(start, i, fps)
         before = len(tracker.reinit_history)
         r = tracker.update(frame)
         ran_reinit = mode == "thesis" and len(tracker.reinit_history) > before

@@ -1,8 +1,10 @@
-"""Frame sources for the command line: a video file or a folder of images (file-name order)."""
+"""Frame sources for the command line: a video file or a folder of images (file-name order), and
+the pacing that feeds them at a video's rate."""
 
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 from typing import Iterator, Tuple
 
@@ -13,6 +15,17 @@ import cv2  # noqa: E402
 import numpy as np
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+
+
+def wait_until_due(start: float, index: int, fps: float) -> None:
+    """Sleeps until frame ``index`` is due when frames come at ``fps`` a second from ``start`` (a
+    ``time.perf_counter()`` reading); at once when it is late or ``fps`` is not positive. By the
+    clock, not by the frame before: a slow frame is not made up by delaying all the later ones."""
+    if not fps or fps <= 0:
+        return
+    wait = start + index / fps - time.perf_counter()
+    if wait > 0:
+        time.sleep(wait)
 
 
 class InputError(ValueError):

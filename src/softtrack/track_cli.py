@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
 
     from softtrack.config import TrackerConfig
-    from softtrack.frames import FrameSource, InputError
+    from softtrack.frames import FrameSource, InputError, wait_until_due
     from softtrack.geometry import PolygonError
     from softtrack.overlay import draw_overlay
     from softtrack.tracker import FrameError, Tracker
@@ -96,7 +96,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"cannot write {args.output}: {exc.strerror}") from None
 
     fps = source.fps if args.fps is None else args.fps
-    period = 1.0 / fps if fps and fps > 0 else 0.0
     tracker = Tracker(config)
     writer = None
     written = 0
@@ -107,10 +106,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         for i, frame in source:
-            if period:
-                wait = start + i * period - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
+            wait_until_due(start, i, fps)
             try:
                 result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
             except PolygonError as exc:

@@ -164,3 +164,20 @@ def test_a_huge_polygon_file_is_refused_by_its_size_before_it_is_parsed(clip, tm
     p.write_text(json.dumps({"polygon": [[100 + i % 7, 100 + i % 5] for i in range(1_000_000)]}))
     proc = run_cli("track", d / "frames", "--polygon", p, "--output", tmp_path / "o.jsonl", "--quiet")
     assert_one_line_error(proc, "huge.json", "bytes")
+
+
+def test_frames_are_paced_by_the_clock_not_by_the_frame_before():
+    """softtrack.frames.wait_until_due (softtrack track, softtrack bench, tools/loss_reasons.py):
+    a frame waits until it is due, a late one does not wait, no rate means no wait."""
+    import time
+
+    from softtrack.frames import wait_until_due
+
+    start = time.perf_counter()
+    wait_until_due(start, 3, 50.0)  # due 60 ms after start
+    assert 0.055 <= time.perf_counter() - start < 0.5
+    late = time.perf_counter()
+    wait_until_due(start, 1, 50.0)  # was due 20 ms after start: long past
+    wait_until_due(late, 1000, 0.0)
+    wait_until_due(late, 1000, None)
+    assert time.perf_counter() - late < 0.05
