@@ -37,6 +37,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "reacquire_max_area_change": 0.0,
     "max_refind_hops": 0,
     "motion_model": "homography",
+    "occlusion_prior_radius": 0.0,
     "instrument_masking": False,
     "refind_deformable": False,
     "track_min_blocks": 0.0,
@@ -171,6 +172,19 @@ class TrackerConfig:
     #: fraction of the AC's size; "tps": the spline's regularisation (AC size units squared).
     #: Tuning scenes, tps: 0.03 0.968, 0.1 0.964 (earlier version: 0.3 0.956, 1.0 0.942).
     deform_stiffness: float = 0.03
+    #: the occlusion prior (softtrack.track.hidden_anchors; thesis: none): where an instrument
+    #: covers the AC and no live tracker is within this share of the AC's size, the nodes of an
+    #: occlusion_prior_grid x occlusion_prior_grid grid over the AC keep the shape it had there in
+    #: the frame before, moved by the live trackers' similarity, and join the motion fit (0 = off).
+    #: Chosen on the real-texture scenes (softtrack.sim.realwarp, seed 0, 300 frames;
+    #: tools/loss_reasons.py --fps 25, 22 Dec 2026; docs/results.md, "The occlusion prior"): frames
+    #: claimed below J 0.7 over real1-4, per run, 104 and 154 without it, 40-59 in four runs of
+    #: 0.15 (0.25: 73 and 67; 0.08: 51 and 81); mean J while visible 0.624 -> 0.669 (held-out real3
+    #: 0.72/0.70 -> 0.79-0.81, real4 unchanged at 0.59). The simulator's exp2 0.92/0.91 -> 0.92-0.93,
+    #: exp5 0.883 -> 0.878. Anchoring also where the AC is out of view, or wherever no tracker is
+    #: near, cost exp5 0.03 of J and exp2 up to 48 frames below 0.7.
+    occlusion_prior_radius: float = 0.15
+    occlusion_prior_grid: int = 6
 
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when the AC, warped back by the fitted motion into the frame its track
@@ -481,6 +495,9 @@ class TrackerConfig:
                                                          "instrument_ac_margin")):
             raise ValueError("instrument_opening, instrument_min_area, instrument_margin, "
                              "instrument_cover_margin and instrument_ac_margin must be in [0, 1)")
+        if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):
+            raise ValueError("need occlusion_prior_radius >= 0 and occlusion_prior_grid >= 2, not "
+                             f"{self.occlusion_prior_radius} and {self.occlusion_prior_grid}")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"min_visible_fraction must be in [0, 1], not {self.min_visible_fraction}")
         if self.max_refind_hops < 0:

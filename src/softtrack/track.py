@@ -7,7 +7,8 @@ A :class:`Track` is the AC between two (re-)initializations: its trackers in the
     follow the trackers (pyramidal Lucas-Kanade, forward-backward check)
     -> set aside the trackers an instrument covers (occluded, not lost) and those that left the view
     -> enough trackers left?
-    -> fit the motion (softtrack.motion_model) and move the polygon
+    -> fit the motion (softtrack.motion_model) and move the polygon; where an instrument hides
+       the AC and no tracker is left, the AC keeps the shape it had (the occlusion prior)
     -> checks: a plausible warp, no fold, trackers not piled on one side (and, with
        track_min_blocks, that the AC still looks as in the frame its track started in)
     -> bring back the trackers no instrument covers any more; replenish a thinned set
@@ -65,6 +66,11 @@ class Track:
     #: the last appearance check's result (None before one); failed checks in a row
     appearance: Optional[appearance.Agreement] = None
     failed_checks: int = 0
+    #: the last fitted motion, reference frame -> the frame before (None: the track starts there)
+    motion: Optional[motion_model.Motion] = None
+    #: (K, 2) float32, the occlusion prior's anchors: nodes of a grid over the reference AC
+    #: (anchor_grid; None until the first step)
+    anchors_ref: Optional[np.ndarray] = None
 
 
 def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max_trackers: int,
@@ -159,10 +165,58 @@ def too_few_trackers(tr: Track, config: TrackerConfig) -> bool:
             or live < config.min_visible_fraction * tr.n_started)
 
 
-def fit_and_move(tr: Track, config: TrackerConfig):
-    """(motion, polygon): the motion from the reference trackers to the current ones and the AC it
-    moves; (None, reason) when there is none, its homography is implausible or the AC folds."""
-    motion = motion_model.fit(tr.ref_points, tr.points, config)
+def anchor_grid(polygon: np.ndarray, across: int) -> np.ndarray:
+    """(K, 2) float32: the nodes of an ``across`` x ``across`` grid over ``polygon``'s bounding
+    box (cell centres) that lie inside it."""
+    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    t = (np.arange(across) + 0.5) / across
+    gx, gy = np.meshgrid(lo[0] + t * (hi[0] - lo[0]), lo[1] + t * (hi[1] - lo[1]))
+    nodes = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    contour = poly.astype(np.float32).reshape(-1, 1, 2)
+    inside = [cv2.pointPolygonTest(contour, (float(x), float(y)), False) >= 0 for x, y in nodes]
+    return nodes[np.array(inside, bool)].astype(np.float32)
+
+
+def hidden_anchors(tr: Track, before: np.ndarray, after: np.ndarray, covering: Optional[np.ndarray],
+                   config: TrackerConfig) -> Tuple[np.ndarray, np.ndarray]:
+    """The occlusion prior: (reference, current) positions of the anchors (``tr.anchors_ref``)
+    that the instruments (``covering``, this frame's mask) hide and that no live tracker is near
+    (within ``occlusion_prior_radius`` of the AC's size; ``before``: the live trackers in the frame
+    before, ``after``: in this one). No tracker sees the tissue there, and a motion fitted to the
+    trackers at the instrument's edge alone spreads their local deformation over it: on real3 the
+    AC shrank to 0.7 of its area under the irrigator while it was claimed (J 0.87 -> 0.63). There
+    the AC keeps the shape it had in the frame before (``tr.motion``) and moves with the similarity
+    that takes the live trackers from ``before`` to ``after``. Both (0, 2) when nothing is hidden,
+    the prior is off, or no similarity fits."""
+    none = np.zeros((0, 2), np.float32)
+    if covering is None or config.occlusion_prior_radius <= 0 or tr.anchors_ref is None \
+            or len(tr.anchors_ref) == 0 or len(after) < 3:
+        return none, none
+    last = tr.anchors_ref if tr.motion is None else tr.motion.apply(tr.anchors_ref).astype(np.float32)
+    radius = config.occlusion_prior_radius * np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0))
+    nearest = ((last[:, None, :] - before[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    hidden = on_mask(covering, last) & (nearest > radius * radius)
+    if not hidden.any():
+        return none, none
+    similarity, _ = cv2.estimateAffinePartial2D(before.reshape(-1, 1, 2), after.reshape(-1, 1, 2),
+                                                method=cv2.RANSAC,
+                                                ransacReprojThreshold=config.ransac_threshold)
+    if similarity is None or not np.all(np.isfinite(similarity)):
+        return none, none
+    moved = last[hidden] @ similarity[:, :2].T + similarity[:, 2]
+    return tr.anchors_ref[hidden], moved.astype(np.float32)
+
+
+def fit_and_move(tr: Track, config: TrackerConfig,
+                 anchors: Optional[Tuple[np.ndarray, np.ndarray]] = None):
+    """(motion, polygon): the motion from the reference trackers to the current ones (with the
+    occlusion prior's ``anchors``, (reference, current), as more of them) and the AC it moves;
+    (None, reason) when there is none, its homography is implausible or the AC folds."""
+    ref, cur = tr.ref_points, tr.points
+    if anchors is not None and len(anchors[0]):
+        ref, cur = np.vstack([ref, anchors[0]]), np.vstack([cur, anchors[1]])
+    motion = motion_model.fit(ref, cur, config)
     if motion is None:
         return None, "no motion fits the trackers"
     if not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, config.max_area_change):
@@ -246,29 +300,33 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     """One frame of tracking, ``prev`` -> ``p``: (the next track, "") or (None, why it failed).
     ``instruments`` gives a frame's instrument masks (None: instrument masking is off)."""
     tr = dataclasses.replace(track)  # arrays are replaced below, never written into
+    if tr.anchors_ref is None:
+        tr.anchors_ref = anchor_grid(tr.ref_polygon, config.occlusion_prior_grid)
     nxt, alive = follow_points(prev.gray, p.gray, tr.points, lk, lk_back, config.lk_fb_threshold)
-    here = None
+    here = covering = None
     if instruments is not None:
         here = instruments(p)
         # lost near an instrument now or in the frame before: LK lost it to the instrument
         near = cv2.bitwise_or(here, instruments(prev))
-        covered = covered_trackers(instruments(p, covering=True), near, tr.points, nxt, alive, config.lk_window)
+        covering = instruments(p, covering=True)
+        covered = covered_trackers(covering, near, tr.points, nxt, alive, config.lk_window)
         nxt, alive = set_aside_covered(tr, nxt, alive, covered)
     if config.exits_are_not_losses:
         alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
+    before = tr.points[alive]
     tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
     if too_few_trackers(tr, config):
         return None, "too few trackers"
-    motion, polygon = fit_and_move(tr, config)
+    motion, polygon = fit_and_move(tr, config, hidden_anchors(tr, before, tr.points, covering, config))
     if motion is None:
         return None, polygon
     if piled_up(tr, motion, polygon, p.size, config):
         return None, "trackers piled on one side"
     tr.frames += 1
-    if not looks_as_found(tr, motion, p, None if instruments is None else instruments(p, covering=True), config):
+    if not looks_as_found(tr, motion, p, covering, config):
         return None, f"the AC no longer looks as where it was found ({tr.appearance.score:.2f} of its blocks)"
     live = len(tr.points)
-    tr.polygon, tr.h = polygon, motion.h
+    tr.polygon, tr.h, tr.motion = polygon, motion.h, motion
     if len(tr.hidden_ref):
         # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
         uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0)

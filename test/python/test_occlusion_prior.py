@@ -1,0 +1,110 @@
+"""The occlusion prior (softtrack.track.hidden_anchors): where an instrument hides the AC and no
+tracker is left, the AC keeps the shape it had instead of the one the trackers at the
+instrument's edge extrapolate; on real tissue (real3, the irrigator over the AC) and in geometry."""
+
+import numpy as np
+import pytest
+
+from softtrack import track
+from softtrack.config import THESIS_OVERRIDES, TrackerConfig
+from softtrack.geometry import polygon_area, polygon_jaccard
+from softtrack.sim import realwarp
+from softtrack.tracker import Tracker
+
+SQUARE = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 200.0], [100.0, 200.0]])
+
+
+def _left_half_track():
+    """A track of the square AC whose trackers are all on its left half (x 105-145), and their
+    positions one frame later: still where x <= 125, squashed towards the left beyond (the tissue
+    at the edge of an instrument that covers the right half), plus a pan of (3, 2) px."""
+    gx, gy = np.meshgrid(np.arange(105.0, 146.0, 5.0), np.arange(105.0, 196.0, 6.0))
+    ref = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
+    tr = track.start_track(ref, SQUARE, 1.0, max_trackers=1000)
+    tr.anchors_ref = track.anchor_grid(SQUARE, TrackerConfig().occlusion_prior_grid)
+    moved = ref.copy()
+    beyond = moved[:, 0] > 125
+    moved[beyond, 0] -= 0.5 * (moved[beyond, 0] - 125)
+    tr.points = moved + np.float32([3.0, 2.0])
+    covering = np.zeros((300, 300), np.uint8)
+    covering[:, 150:] = 255  # the instrument over the right half
+    return tr, ref, covering
+
+
+def test_anchors_are_a_grid_inside_the_ac():
+    nodes = track.anchor_grid(np.array([[0.0, 0.0], [60.0, 0.0], [0.0, 60.0]]), 6)
+    # a 6 x 6 grid of 10 px cells over the triangle's box: the cell centres on or below its diagonal
+    assert len(nodes) == 21
+    assert np.all(nodes[:, 0] + nodes[:, 1] <= 60.0)
+
+
+def test_the_hidden_part_keeps_its_shape_where_a_fit_to_the_edge_would_squash_it():
+    config = TrackerConfig()
+    tr, before, covering = _left_half_track()
+    anchors = track.hidden_anchors(tr, before, tr.points, covering, config)
+    assert len(anchors[0]) > 0 and np.all(anchors[0][:, 0] > 150), "only the covered half is anchored"
+    # the anchors move with the live trackers' similarity (the pan, a little of the squash in it)
+    assert np.abs(anchors[1] - anchors[0] - [3.0, 2.0]).max() < 4.0
+    _, with_prior = track.fit_and_move(tr, config, anchors)
+    _, without = track.fit_and_move(tr, config)
+    right_edge = lambda polygon: abs(polygon[:, 0].max() - 203.0)  # noqa: E731  (from x 200, panned by 3)
+    assert right_edge(with_prior) < 4.0, f"the hidden edge moved {right_edge(with_prior):.1f} px"
+    assert right_edge(without) > 20.0, "the scene does not tell the prior from an extrapolation"
+    assert polygon_area(with_prior) > 0.95 * polygon_area(SQUARE) > polygon_area(without)
+
+
+def test_nothing_is_anchored_where_the_tissue_is_seen():
+    config = TrackerConfig()
+    tr, before, covering = _left_half_track()
+    assert len(track.hidden_anchors(tr, before, tr.points, None, config)[0]) == 0  # masking off
+    assert len(track.hidden_anchors(tr, before, tr.points, np.zeros_like(covering), config)[0]) == 0
+    # an instrument over the trackers' half: every anchor there has a tracker near it
+    left = np.zeros_like(covering)
+    left[:, :150] = 255
+    assert len(track.hidden_anchors(tr, before, tr.points, left, config)[0]) == 0
+    off = TrackerConfig(occlusion_prior_radius=0.0)
+    assert len(track.hidden_anchors(tr, before, tr.points, covering, off)[0]) == 0
+
+
+def test_the_prior_is_realtime_only_and_checked():
+    assert TrackerConfig().occlusion_prior_radius > 0
+    assert THESIS_OVERRIDES["occlusion_prior_radius"] == 0.0
+    for bad in ({"occlusion_prior_radius": -0.1}, {"occlusion_prior_grid": 1}):
+        with pytest.raises(ValueError, match="occlusion_prior"):
+            TrackerConfig(**bad)
+
+
+@pytest.fixture(scope="module")
+def irrigator_over_real3():
+    """Frames 41-80 of the real-texture scene real3 (da Vinci bowel and fat, deforming) while the
+    irrigator covers 20-38 % of the AC, and their truth."""
+    scene = realwarp.make_scene("real3")
+    rng = np.random.default_rng(0)
+    return [scene.render(i, rng) for i in range(41, 81)]
+
+
+def _claimed_jaccards(frames, config):
+    tracker = Tracker(config)
+    try:
+        out = []
+        for k, (image, truth) in enumerate(frames):
+            result = tracker.init(image, truth.polygon) if k == 0 else tracker.update(image)
+            if result.polygon is not None:
+                out.append(polygon_jaccard(np.asarray(result.polygon), truth.polygon))
+        return out
+    finally:
+        tracker.close()
+
+
+def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_real3):
+    assert max(t.instrument_fraction for _, t in irrigator_over_real3) > 0.2
+    with_prior = _claimed_jaccards(irrigator_over_real3, TrackerConfig())
+    without = _claimed_jaccards(irrigator_over_real3, TrackerConfig(occlusion_prior_radius=0.0))
+    # measured here: every frame claimed, mean J 0.794, lowest 0.703; without the prior mean J
+    # 0.745 and 14 frames claimed below J 0.7 (lowest 0.665) as the AC shrank under the irrigator
+    assert len(with_prior) >= 0.9 * len(irrigator_over_real3)
+    wrong = lambda jaccards: sum(j < 0.7 for j in jaccards)  # noqa: E731
+    assert wrong(without) >= 8, "without the prior the AC held too: the scene tests nothing"
+    assert wrong(with_prior) <= 2 and min(with_prior) >= 0.68, \
+        f"{wrong(with_prior)} frames claimed below J 0.7, the lowest at {min(with_prior):.2f}"
+    assert np.mean(with_prior) >= np.mean(without) + 0.03
