@@ -1,7 +1,8 @@
 """softtrack.drivers.replay.latency_rows: the bench's per-frame latency file (pure; no ROS needed)."""
 from types import SimpleNamespace
 
-from softtrack.drivers.replay import latency_rows, read_into_page_cache, right_camera_lag_ms
+from softtrack.drivers.replay import (file_answer, latency_rows, print_latency, read_into_page_cache,
+                                     right_camera_lag_ms)
 
 
 def test_rows_in_arrival_order_with_the_frames_never_answered():
@@ -48,3 +49,24 @@ def test_a_frame_answered_as_dropped_says_so():
     rows = latency_rows(figures)
     assert rows[0]["phase"] == "dropped" and rows[0]["latency_ms"] is None
     assert rows[1]["phase"] == "tracking" and rows[1]["latency_ms"] == 20.0
+
+
+def _constraint(phase):
+    return SimpleNamespace(phase=phase, processing_ms=0.0 if phase in ("lost", "dropped") else 9.0)
+
+
+def test_the_watchdogs_lost_never_replaces_a_frames_answer(capsys):
+    """The watchdog stamps ROS time, which the paused bag's clock holds at frame 0's stamp: its
+    "lost" came after frame 0's "init" and, filed with the answers, replaced it."""
+    store = {"answers": {}, "dropped": {}, "watchdog": {}}
+    file_answer(store, 100, 1.02, _constraint("init"))
+    file_answer(store, 100, 1.30, _constraint("lost"))  # the watchdog, while the bag is held
+    file_answer(store, 140, 1.33, _constraint("dropped"))
+    file_answer(store, 180, 1.36, _constraint("tracking"))
+    assert {s: m.phase for s, (_, m) in store["answers"].items()} == {100: "init", 180: "tracking"}
+    assert list(store["dropped"]) == [140] and list(store["watchdog"]) == [100]
+    figures = {"arrivals": {100: 1.0, 140: 1.04, 180: 1.08}, **store}
+    assert [r["phase"] for r in latency_rows(figures)] == ["init", "dropped", "tracking"]
+    print_latency(figures)
+    out = capsys.readouterr().out
+    assert "2 for 3 input frames" in out and "1 from the watchdog" in out

@@ -136,6 +136,17 @@ def screenshot_is_not_blank(path: Path) -> bool:
     return img is not None and float(img.std()) > 5.0
 
 
+def file_answer(store: dict, stamp_ns: int, received: float, m) -> None:
+    """Keeps one ActiveConstraint ``m`` (received at ``received``, perf_counter s) in ``store``, a
+    dict of dicts by stamp: ``answers``, the tracker node's answer to its image; ``dropped``, its
+    answer to an image it had no time for (never valid: not an answer of the tracker's, kept apart
+    from the latency figures); ``watchdog``, the watchdog's "lost", about no image. The watchdog
+    stamps ROS time now, which a bag the gate holds paused keeps at a frame's stamp: filed with the
+    answers, it replaced frame 0's "init" (make demo, 22 Dec, a host 4x slower than usual)."""
+    kind = {"dropped": "dropped", "lost": "watchdog"}.get(m.phase, "answers")
+    store[kind][stamp_ns] = (received, m)
+
+
 def run(args) -> int:
     scene = Path(args.scene).resolve()
     ensure_scene(scene, args.scenario, args.frames)
@@ -240,7 +251,8 @@ def record(out: Path, gt, env, want_rviz: bool, args):
 
     rospy.init_node("softtrack_replay", anonymous=True, disable_signals=True)
     lock = threading.Lock()
-    arrivals, answers, overlay = {}, {}, []
+    store = {"answers": {}, "dropped": {}, "watchdog": {}}
+    arrivals, answers, overlay = {}, store["answers"], []
     bridge = CvBridge()
     writer = {"w": None}
 
@@ -248,14 +260,10 @@ def record(out: Path, gt, env, want_rviz: bool, args):
         with lock:
             arrivals[m.header.stamp.to_nsec()] = time.perf_counter()
 
-    dropped = {}
-
     def on_constraint(m):
         now = time.perf_counter()
         with lock:
-            # an image the tracker node had no time for gets an answer of phase "dropped" (never
-            # valid): not an answer of the tracker's, kept apart from the latency figures
-            (dropped if m.phase == "dropped" else answers)[m.header.stamp.to_nsec()] = (now, m)
+            file_answer(store, m.header.stamp.to_nsec(), now, m)
 
     def on_overlay(m):
         import cv2
@@ -341,7 +349,8 @@ def record(out: Path, gt, env, want_rviz: bool, args):
     with lock:
         return {"arrivals": dict(arrivals), "answers": dict(answers), "frames": len(gt),
                 "screenshot": shot_taken, "diagnostics": dict(diagnostics), "rectified": dict(rectified),
-                "right": dict(right), "dropped": dict(dropped)}
+                "right": dict(right), "dropped": dict(store["dropped"]),
+                "watchdog": dict(store["watchdog"])}
 
 
 def score(out: Path, scene: Path, figures) -> int:
@@ -391,9 +400,11 @@ def print_latency(figures) -> None:
           f"(wall clock): "
           f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
           f"over {len(lat)} frames")
-    extra = n_out - len(lat)  # e.g. the watchdog's "lost" once the bag is over: no input frame's stamp
+    extra = n_out - len(lat)  # answers that match no input frame's stamp
+    watchdog = len(figures.get("watchdog", {}))  # its "lost" while no image came, e.g. once the bag is over
     print(f"constraint messages: {len(lat)} for {n_in} input frames ({100.0 * len(lat) / max(1, n_in):.1f} %)"
-          + (f", and {extra} for no input frame (the watchdog's)" if extra else ""))
+          + (f", {extra} for no input frame" if extra else "")
+          + (f", and {watchdog} from the watchdog (no image came)" if watchdog else ""))
     dropped = [s for s in figures.get("dropped", {}) if s in figures["arrivals"] and s not in figures["answers"]]
     print(f"  frames the tracker node had no time for (answered as dropped, not valid): {len(dropped)}; "
           f"answered either way: {100.0 * (len(lat) + len(dropped)) / max(1, n_in):.1f} % of the input frames")
