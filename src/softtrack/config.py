@@ -38,6 +38,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "max_refind_hops": 0,
     "motion_model": "homography",
     "occlusion_prior_radius": 0.0,
+    "fill_empty_radius": 0.0,
     "instrument_masking": False,
     "refind_deformable": False,
     "track_min_blocks": 0.0,
@@ -185,6 +186,21 @@ class TrackerConfig:
     #: near, cost exp5 0.03 of J and exp2 up to 48 frames below 0.7.
     occlusion_prior_radius: float = 0.15
     occlusion_prior_grid: int = 6
+    #: tissue of the AC without trackers (softtrack.track.fill_empty; thesis: never filled): in
+    #: the first fill_empty_frames frames of a track, where an anchor of that grid is seen (in view,
+    #: no instrument over it) and no live tracker is within this share of the AC's size, new corner
+    #: trackers start around it (0 = off). An AC re-found beside an instrument has none where the
+    #: instrument was, and drifts there once it has gone (real2 frames 112-134: J 0.88 -> 0.61,
+    #: fully visible). Chosen on the real-texture scenes (tools/loss_reasons.py --fps 25, 22 Dec
+    #: 2026; docs/results.md, "Trackers for the tissue"), with the occlusion prior at 0.15: frames
+    #: claimed below J 0.7 over real1-4 a run 40-59 -> 17, 32, 4 and 4 (four runs each); mean J
+    #: while visible 0.669 -> 0.699; simulator exp2 0.92-0.93 -> 0.89-0.93, exp3 without its
+    #: wrong mode in two runs, exp5 0.878 -> 0.891. Filling at any age
+    #: of a track pinned new trackers to the drift: real1 held at J 0.68-0.70 for 70 frames
+    #: (25-87 frames below 0.7 in three runs of four); 0.25 put trackers on the irrigator's edge
+    #: (real3 128-129 frames below 0.7); 25 frames: real4 66 and 100.
+    fill_empty_radius: float = 0.15
+    fill_empty_frames: int = 50
 
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when the AC, warped back by the fitted motion into the frame its track
@@ -495,6 +511,9 @@ class TrackerConfig:
                                                          "instrument_ac_margin")):
             raise ValueError("instrument_opening, instrument_min_area, instrument_margin, "
                              "instrument_cover_margin and instrument_ac_margin must be in [0, 1)")
+        if not (self.fill_empty_radius >= 0 and self.fill_empty_frames >= 0):
+            raise ValueError("need fill_empty_radius >= 0 and fill_empty_frames >= 0, not "
+                             f"{self.fill_empty_radius} and {self.fill_empty_frames}")
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):
             raise ValueError("need occlusion_prior_radius >= 0 and occlusion_prior_grid >= 2, not "
                              f"{self.occlusion_prior_radius} and {self.occlusion_prior_grid}")

@@ -11,7 +11,8 @@ A :class:`Track` is the AC between two (re-)initializations: its trackers in the
        the AC and no tracker is left, the AC keeps the shape it had (the occlusion prior)
     -> checks: a plausible warp, no fold, trackers not piled on one side (and, with
        track_min_blocks, that the AC still looks as in the frame its track started in)
-    -> bring back the trackers no instrument covers any more; replenish a thinned set
+    -> bring back the trackers no instrument covers any more; replenish a thinned set, and early in
+       a track give trackers to the tissue of the AC that has none
 
 It never changes the track it is given: it returns the next one, or None and the reason. The
 thesis mode and the realtime mode both track with it (softtrack.tracker).
@@ -294,6 +295,44 @@ def replenish(tr: Track, p: Processed, motion, config: TrackerConfig,
     tr.ref_anchor = tr.ref_points.mean(axis=0)
 
 
+def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instruments: Optional[np.ndarray],
+               covering: Optional[np.ndarray]) -> None:
+    """Adds corner trackers (at most 3 an anchor) around the anchors (``tr.anchors_ref``, where
+    ``motion`` puts them) that are in view, not on ``covering`` (this frame's covering instrument
+    mask) and have no live tracker within ``fill_empty_radius`` of the AC's size: tissue of the AC
+    that no tracker follows (the part an instrument has just left, in an AC re-found beside it).
+    Only in the first ``fill_empty_frames`` frames of a track: a new tracker's reference place comes
+    from the motion of its frame and keeps that motion's error, small right after the AC was drawn
+    or re-found, not after tens of frames of drift. New trackers start off ``instruments`` (the
+    wide mask) and count as started."""
+    if (config.fill_empty_radius <= 0 or tr.frames > config.fill_empty_frames or not len(tr.points)
+            or tr.anchors_ref is None or len(tr.anchors_ref) == 0):
+        return
+    here = motion.apply(tr.anchors_ref).astype(np.float32)
+    radius = config.fill_empty_radius * np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0))
+    nearest = ((here[:, None, :] - tr.points[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    empty = (nearest > radius * radius) & in_view(here, p.size, config.lk_window / 2.0)
+    if covering is not None:
+        empty &= ~on_mask(covering, here)
+    if not empty.any():
+        return
+    around = np.zeros(p.gray.shape, np.uint8)
+    for x, y in here[empty]:
+        cv2.circle(around, (int(round(x)), int(round(y))), int(round(radius)), 255, -1)
+    mask = around & geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, config, instruments)
+    corners = corner_points(p.gray, mask, 3 * int(empty.sum()))
+    if len(corners) == 0:
+        return
+    try:
+        ref = motion.inverse(corners).astype(np.float32)
+    except np.linalg.LinAlgError:
+        return
+    tr.points = np.vstack([tr.points, corners])
+    tr.ref_points = np.vstack([tr.ref_points, ref])
+    tr.n_started += len(corners)
+    tr.ref_anchor = tr.ref_points.mean(axis=0)
+
+
 # ------------------------------------------------------------------------------------ the step
 def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, lk: dict, lk_back: dict,
             instruments: Optional[InstrumentsOf] = None) -> Tuple[Optional[Track], str]:
@@ -332,4 +371,5 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0)
     if config.replenish_fraction > 0 and live < config.replenish_fraction * tr.n_started:
         replenish(tr, p, motion, config, here)
+    fill_empty(tr, p, motion, config, here, covering)
     return tr, ""

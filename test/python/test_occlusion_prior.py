@@ -1,14 +1,20 @@
-"""The occlusion prior (softtrack.track.hidden_anchors): where an instrument hides the AC and no
-tracker is left, the AC keeps the shape it had instead of the one the trackers at the
-instrument's edge extrapolate; on real tissue (real3, the irrigator over the AC) and in geometry."""
+"""The parts of the AC that no tracker follows. The occlusion prior (softtrack.track.hidden_anchors):
+where an instrument hides the AC and no tracker is left, the AC keeps the shape it had instead of
+the one the trackers at the instrument's edge extrapolate; on real tissue (real3, the irrigator
+over the AC) and in geometry. And softtrack.track.fill_empty: tissue of a young track that no
+tracker follows gets trackers, on a real frame."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 
-from softtrack import track
+from softtrack import motion_model, track
 from softtrack.config import THESIS_OVERRIDES, TrackerConfig
 from softtrack.geometry import polygon_area, polygon_jaccard
+from softtrack.preprocess import preprocess
 from softtrack.sim import realwarp
+from softtrack.synthetic import tissue_image
 from softtrack.tracker import Tracker
 
 SQUARE = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 200.0], [100.0, 200.0]])
@@ -108,3 +114,56 @@ def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_
     assert wrong(with_prior) <= 2 and min(with_prior) >= 0.68, \
         f"{wrong(with_prior)} frames claimed below J 0.7, the lowest at {min(with_prior):.2f}"
     assert np.mean(with_prior) >= np.mean(without) + 0.03
+
+
+def _young_track_on_real_tissue():
+    """A real in-vivo frame at processing scale, a square AC over its tissue whose trackers are the
+    corners of its left half only (the right half as an instrument that has just left leaves it),
+    one frame into the track, the motion the identity."""
+    config = TrackerConfig()
+    p = preprocess(tissue_image(), config)
+    square = np.array([[200.0, 150.0], [360.0, 150.0], [360.0, 310.0], [200.0, 310.0]])
+    left = np.zeros(p.gray.shape, np.uint8)
+    left[150:310, 200:280] = 255
+    corners = track.corner_points(p.gray, left, 40)
+    tr = track.start_track(corners, square, 1.0, config.max_trackers)
+    tr.anchors_ref = track.anchor_grid(square, config.occlusion_prior_grid)
+    tr.frames = 1
+    identity = motion_model.Motion(np.eye(3), np.ones(len(corners), bool))
+    return config, p, tr, identity, len(corners)
+
+
+def test_tissue_no_tracker_follows_gets_trackers_early_in_a_track():
+    config, p, tr, identity, n = _young_track_on_real_tissue()
+    assert n >= 20
+    no_instrument = np.zeros(p.gray.shape, np.uint8)
+    track.fill_empty(tr, p, identity, config, no_instrument, no_instrument)
+    new = tr.points[n:]
+    assert len(new) >= 10, f"{len(new)} trackers added"
+    assert np.all(new[:, 0] > 270), "added where trackers already were"
+    assert np.allclose(tr.ref_points[n:], new) and tr.n_started == n + len(new)
+
+
+def test_no_tracker_is_added_under_an_instrument_or_late_in_a_track():
+    config, p, tr, identity, n = _young_track_on_real_tissue()
+    covering = np.zeros(p.gray.shape, np.uint8)
+    covering[:, 280:] = 255  # the instrument still over the right half
+    track.fill_empty(tr, p, identity, config, covering, covering)
+    assert np.all(tr.points[n:, 0] < 280), "a tracker started on the instrument"
+    assert len(tr.points) < n + 10, "the hidden half was filled"
+    tr = dataclasses.replace(tr, points=tr.points[:n], ref_points=tr.ref_points[:n])
+    nothing = np.zeros_like(covering)
+    tr.frames = config.fill_empty_frames + 1  # the track's motion has had time to drift
+    track.fill_empty(tr, p, identity, config, nothing, nothing)
+    assert len(tr.points) == n
+    tr.frames = 1
+    track.fill_empty(tr, p, identity, TrackerConfig(fill_empty_radius=0.0), nothing, nothing)
+    assert len(tr.points) == n
+
+
+def test_filling_is_realtime_only_and_checked():
+    assert TrackerConfig().fill_empty_radius > 0 and TrackerConfig().fill_empty_frames > 0
+    assert THESIS_OVERRIDES["fill_empty_radius"] == 0.0
+    for bad in ({"fill_empty_radius": -1.0}, {"fill_empty_frames": -1}):
+        with pytest.raises(ValueError, match="fill_empty"):
+            TrackerConfig(**bad)
