@@ -179,6 +179,16 @@ def anchor_grid(polygon: np.ndarray, across: int) -> np.ndarray:
     return nodes[np.array(inside, bool)].astype(np.float32)
 
 
+def ac_size(tr: Track) -> float:
+    """The size of ``tr``'s current AC: the square root of its area (px)."""
+    return float(np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0)))
+
+
+def far_from_trackers(points: np.ndarray, trackers: np.ndarray, radius: float) -> np.ndarray:
+    """(N,) bool: which of ``points`` have none of ``trackers`` within ``radius`` px."""
+    return ((points[:, None, :] - trackers[None, :, :]) ** 2).sum(axis=2).min(axis=1) > radius * radius
+
+
 def hidden_anchors(tr: Track, before: np.ndarray, after: np.ndarray, covering: Optional[np.ndarray],
                    config: TrackerConfig) -> Tuple[np.ndarray, np.ndarray]:
     """The occlusion prior: (reference, current) positions of the anchors (``tr.anchors_ref``)
@@ -195,9 +205,7 @@ def hidden_anchors(tr: Track, before: np.ndarray, after: np.ndarray, covering: O
             or len(tr.anchors_ref) == 0 or len(after) < 3:
         return none, none
     last = tr.anchors_ref if tr.motion is None else tr.motion.apply(tr.anchors_ref).astype(np.float32)
-    radius = config.occlusion_prior_radius * np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0))
-    nearest = ((last[:, None, :] - before[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-    hidden = on_mask(covering, last) & (nearest > radius * radius)
+    hidden = on_mask(covering, last) & far_from_trackers(last, before, config.occlusion_prior_radius * ac_size(tr))
     if not hidden.any():
         return none, none
     similarity, _ = cv2.estimateAffinePartial2D(before.reshape(-1, 1, 2), after.reshape(-1, 1, 2),
@@ -282,17 +290,23 @@ def replenish(tr: Track, p: Processed, motion, config: TrackerConfig,
     want = max(0, min(config.max_trackers, tr.n_started) - len(tr.points) - len(tr.hidden_ref))
     if want < 4:
         return
-    corners = corner_points(p.gray, mask, want)
+    if add_trackers(tr, corner_points(p.gray, mask, want), motion):
+        tr.n_started = len(tr.points) + len(tr.hidden_ref)
+
+
+def add_trackers(tr: Track, corners: np.ndarray, motion) -> int:
+    """Adds ``corners`` (current frame) to ``tr``'s live trackers, their reference places by the
+    inverse of ``motion``; returns how many (0: none given, or the motion has no inverse)."""
     if len(corners) == 0:
-        return
+        return 0
     try:
         ref = motion.inverse(corners).astype(np.float32)
     except np.linalg.LinAlgError:
-        return
+        return 0
     tr.points = np.vstack([tr.points, corners])
     tr.ref_points = np.vstack([tr.ref_points, ref])
-    tr.n_started = len(tr.points) + len(tr.hidden_ref)
     tr.ref_anchor = tr.ref_points.mean(axis=0)
+    return len(corners)
 
 
 def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instruments: Optional[np.ndarray],
@@ -309,9 +323,8 @@ def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instrumen
             or tr.anchors_ref is None or len(tr.anchors_ref) == 0):
         return
     here = motion.apply(tr.anchors_ref).astype(np.float32)
-    radius = config.fill_empty_radius * np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0))
-    nearest = ((here[:, None, :] - tr.points[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-    empty = (nearest > radius * radius) & in_view(here, p.size, config.lk_window / 2.0)
+    radius = config.fill_empty_radius * ac_size(tr)
+    empty = far_from_trackers(here, tr.points, radius) & in_view(here, p.size, config.lk_window / 2.0)
     if covering is not None:
         empty &= ~on_mask(covering, here)
     if not empty.any():
@@ -320,17 +333,7 @@ def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instrumen
     for x, y in here[empty]:
         cv2.circle(around, (int(round(x)), int(round(y))), int(round(radius)), 255, -1)
     mask = around & geometry.polygon_mask(tr.polygon, p.gray.shape) & tissue_mask(p.color, config, instruments)
-    corners = corner_points(p.gray, mask, 3 * int(empty.sum()))
-    if len(corners) == 0:
-        return
-    try:
-        ref = motion.inverse(corners).astype(np.float32)
-    except np.linalg.LinAlgError:
-        return
-    tr.points = np.vstack([tr.points, corners])
-    tr.ref_points = np.vstack([tr.ref_points, ref])
-    tr.n_started += len(corners)
-    tr.ref_anchor = tr.ref_points.mean(axis=0)
+    tr.n_started += add_trackers(tr, corner_points(p.gray, mask, 3 * int(empty.sum())), motion)
 
 
 # ------------------------------------------------------------------------------------ the step
