@@ -67,11 +67,11 @@ class Track:
     #: the last appearance check's result (None before one); failed checks in a row
     appearance: Optional[appearance.Agreement] = None
     failed_checks: int = 0
-    #: the last fitted motion, reference frame -> the frame before (None: the track starts there)
-    motion: Optional[motion_model.Motion] = None
-    #: (K, 2) float32, the occlusion prior's anchors: nodes of a grid over the reference AC
-    #: (anchor_grid; None until the first step)
+    #: (K, 2) float32, the anchors of the occlusion prior and of fill_empty: nodes of a grid over
+    #: the reference AC (place_anchors; None until the first step, or when both are off), and
+    #: where the last fitted motion put them (the reference places at the track's start)
     anchors_ref: Optional[np.ndarray] = None
+    anchors: Optional[np.ndarray] = None
 
 
 def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max_trackers: int,
@@ -179,6 +179,13 @@ def anchor_grid(polygon: np.ndarray, across: int) -> np.ndarray:
     return nodes[np.array(inside, bool)].astype(np.float32)
 
 
+def place_anchors(tr: Track, across: int) -> None:
+    """Gives ``tr`` its anchors (anchor_grid of its reference AC), in the reference frame: where
+    the track starts."""
+    tr.anchors_ref = anchor_grid(tr.ref_polygon, across)
+    tr.anchors = tr.anchors_ref.copy()
+
+
 def ac_size(tr: Track) -> float:
     """The size of ``tr``'s current AC: the square root of its area (px)."""
     return float(np.sqrt(max(geometry.polygon_area(tr.polygon), 1.0)))
@@ -197,14 +204,14 @@ def hidden_anchors(tr: Track, before: np.ndarray, after: np.ndarray, covering: O
     before, ``after``: in this one). No tracker sees the tissue there, and a motion fitted to the
     trackers at the instrument's edge alone spreads their local deformation over it: on real3 the
     AC shrank to 0.7 of its area under the irrigator while it was claimed (J 0.87 -> 0.63). There
-    the AC keeps the shape it had in the frame before (``tr.motion``) and moves with the similarity
+    the AC keeps the shape it had in the frame before (``tr.anchors``) and moves with the similarity
     that takes the live trackers from ``before`` to ``after``. Both (0, 2) when nothing is hidden,
     the prior is off, or no similarity fits."""
     none = np.zeros((0, 2), np.float32)
     if covering is None or config.occlusion_prior_radius <= 0 or tr.anchors_ref is None \
             or len(tr.anchors_ref) == 0 or len(after) < 3:
         return none, none
-    last = tr.anchors_ref if tr.motion is None else tr.motion.apply(tr.anchors_ref).astype(np.float32)
+    last = tr.anchors
     hidden = on_mask(covering, last) & far_from_trackers(last, before, config.occlusion_prior_radius * ac_size(tr))
     if not hidden.any():
         return none, none
@@ -311,8 +318,8 @@ def add_trackers(tr: Track, corners: np.ndarray, motion) -> int:
 
 def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instruments: Optional[np.ndarray],
                covering: Optional[np.ndarray]) -> None:
-    """Adds corner trackers (at most 3 an anchor) around the anchors (``tr.anchors_ref``, where
-    ``motion`` puts them) that are in view, not on ``covering`` (this frame's covering instrument
+    """Adds corner trackers (at most 3 an anchor) around the anchors (``tr.anchors``: where
+    ``motion``, this frame's, puts them) that are in view, not on ``covering`` (this frame's covering instrument
     mask) and have no live tracker within ``fill_empty_radius`` of the AC's size: tissue of the AC
     that no tracker follows (the part an instrument has just left, in an AC re-found beside it).
     Only in the first ``fill_empty_frames`` frames of a track: a new tracker's reference place comes
@@ -322,7 +329,7 @@ def fill_empty(tr: Track, p: Processed, motion, config: TrackerConfig, instrumen
     if (config.fill_empty_radius <= 0 or tr.frames > config.fill_empty_frames or not len(tr.points)
             or tr.anchors_ref is None or len(tr.anchors_ref) == 0):
         return
-    here = motion.apply(tr.anchors_ref).astype(np.float32)
+    here = tr.anchors
     radius = config.fill_empty_radius * ac_size(tr)
     empty = far_from_trackers(here, tr.points, radius) & in_view(here, p.size, config.lk_window / 2.0)
     if covering is not None:
@@ -342,8 +349,8 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     """One frame of tracking, ``prev`` -> ``p``: (the next track, "") or (None, why it failed).
     ``instruments`` gives a frame's instrument masks (None: instrument masking is off)."""
     tr = dataclasses.replace(track)  # arrays are replaced below, never written into
-    if tr.anchors_ref is None:
-        tr.anchors_ref = anchor_grid(tr.ref_polygon, config.occlusion_prior_grid)
+    if tr.anchors_ref is None and (config.occlusion_prior_radius > 0 or config.fill_empty_radius > 0):
+        place_anchors(tr, config.occlusion_prior_grid)
     nxt, alive = follow_points(prev.gray, p.gray, tr.points, lk, lk_back, config.lk_fb_threshold)
     here = covering = None
     if instruments is not None:
@@ -368,7 +375,9 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     if not looks_as_found(tr, motion, p, covering, config):
         return None, f"the AC no longer looks as where it was found ({tr.appearance.score:.2f} of its blocks)"
     live = len(tr.points)
-    tr.polygon, tr.h, tr.motion = polygon, motion.h, motion
+    tr.polygon, tr.h = polygon, motion.h
+    if tr.anchors_ref is not None and len(tr.anchors_ref):
+        tr.anchors = motion.apply(tr.anchors_ref).astype(np.float32)  # the prior's next "last"
     if len(tr.hidden_ref):
         # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
         uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0)

@@ -27,7 +27,7 @@ def _left_half_track():
     gx, gy = np.meshgrid(np.arange(105.0, 146.0, 5.0), np.arange(105.0, 196.0, 6.0))
     ref = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float32)
     tr = track.start_track(ref, SQUARE, 1.0, max_trackers=1000)
-    tr.anchors_ref = track.anchor_grid(SQUARE, TrackerConfig().occlusion_prior_grid)
+    track.place_anchors(tr, TrackerConfig().occlusion_prior_grid)
     moved = ref.copy()
     beyond = moved[:, 0] > 125
     moved[beyond, 0] -= 0.5 * (moved[beyond, 0] - 125)
@@ -106,8 +106,9 @@ def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_
     assert max(t.instrument_fraction for _, t in irrigator_over_real3) > 0.2
     with_prior = _claimed_jaccards(irrigator_over_real3, TrackerConfig())
     without = _claimed_jaccards(irrigator_over_real3, TrackerConfig(occlusion_prior_radius=0.0))
-    # measured here: every frame claimed, mean J 0.794, lowest 0.703; without the prior mean J
-    # 0.745 and 14 frames claimed below J 0.7 (lowest 0.665) as the AC shrank under the irrigator
+    # measured here (with fill_empty on, 22 Dec): every frame claimed, mean J 0.800, lowest 0.715;
+    # without the prior mean J 0.770 and 10 frames claimed below J 0.7 (lowest 0.662) as the AC
+    # shrank under the irrigator (before fill_empty: 0.794 / 0.703 against 0.745 and 14 frames)
     assert len(with_prior) >= 0.9 * len(irrigator_over_real3)
     wrong = lambda jaccards: sum(j < 0.7 for j in jaccards)  # noqa: E731
     assert wrong(without) >= 8, "without the prior the AC held too: the scene tests nothing"
@@ -127,7 +128,7 @@ def _young_track_on_real_tissue():
     left[150:310, 200:280] = 255
     corners = track.corner_points(p.gray, left, 40)
     tr = track.start_track(corners, square, 1.0, config.max_trackers)
-    tr.anchors_ref = track.anchor_grid(square, config.occlusion_prior_grid)
+    track.place_anchors(tr, config.occlusion_prior_grid)
     tr.frames = 1
     identity = motion_model.Motion(np.eye(3), np.ones(len(corners), bool))
     return config, p, tr, identity, len(corners)
