@@ -332,6 +332,24 @@ class TrackerConfig:
     scene_align: bool = True
     scene_block_ncc: float = 0.7
     scene_min_matched: float = 0.5
+    #: realtime: when the scene's one homography puts the AC where it does not look as before
+    #: (scene_min_matched fails) after the AC was out of sight (a black-out, out of view: the
+    #: tissue may have deformed meanwhile), it is aligned there anyway
+    #: (softtrack.reinit.place_checked) on the first frame the scene is followed again and every
+    #: scene_deformed_every-th after (0: never), if instruments cover at most
+    #: scene_deformed_max_covered of it, and claimed only if at least scene_deformed_min_score
+    #: of its blocks match (stricter than a re-find's refind_min_blocks). Chosen on the tuning
+    #: scenes real1/real2 (tools/loss_reasons.py --fps 25, 22 Dec 2026; docs/results.md,
+    #: "Re-claiming tissue that deformed while unseen"): aligning every lost frame claimed 76-103
+    #: frames below J 0.7 a run (0-4 without): ACs 51-62 % under an instrument or with 0.71-0.80
+    #: of their blocks matching were at J 0.50-0.75; after losses under an instrument too, it
+    #: re-claimed ACs that had drifted there before the loss (real1 44-106 frames). As adopted,
+    #: real1 0-4 frames in 5 of 6 runs, real2 0. Held-out real3 is re-claimed on the first frame
+    #: after its black-out instead of 19 frames later (mean J 0.776 -> 0.825-0.830, three runs),
+    #: real4 unchanged. Every third frame bounds the cost: one alignment is 7-24 ms at 640x512.
+    scene_deformed_every: int = 3
+    scene_deformed_max_covered: float = 0.5
+    scene_deformed_min_score: float = 0.9
     reinit_ransac_threshold: float = 4.0  #: homography re-initialization, px
     min_reinit_inliers: int = 12  #: homography re-initialization: inliers of the best template
     #: homography re-initialization: a template fewer re-finds away from the surgeon's drawing is
@@ -517,6 +535,10 @@ class TrackerConfig:
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):
             raise ValueError("need occlusion_prior_radius >= 0 and occlusion_prior_grid >= 2, not "
                              f"{self.occlusion_prior_radius} and {self.occlusion_prior_grid}")
+        if not (self.scene_deformed_every >= 0 and 0 <= self.scene_deformed_max_covered <= 1
+                and 0 <= self.scene_deformed_min_score <= 1):
+            raise ValueError("need scene_deformed_every >= 0 and scene_deformed_max_covered, "
+                             "scene_deformed_min_score in [0, 1]")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"min_visible_fraction must be in [0, 1], not {self.min_visible_fraction}")
         if self.max_refind_hops < 0:

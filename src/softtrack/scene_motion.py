@@ -34,6 +34,9 @@ class Prediction:
     score: float  #: fraction of the predicted AC's blocks that look as in the last good frame
     visible: float  #: fraction of the predicted AC's area inside the frame
     accepted: bool
+    #: at least scene_min_visible of it in the frame and a plausible warp: what the appearance
+    #: check was run on (an AC the scene cannot place is not worth aligning)
+    plausible: bool = False
 
 
 #: the blur before the appearance check's correlations
@@ -74,6 +77,11 @@ class SceneMotion:
         # lens, dense smoke) the scene is looked for again from there, for up to scene_max_gap frames
         self.anchor = (gray, self.points.copy(), self.ref_points.copy())
         self.gap = 0
+        #: predictions made (frames the scene was followed in since the AC was lost)
+        self.predictions = 0
+        #: whether the AC has been out of sight since: the whole view gone (a black-out) or the
+        #: predicted AC mostly out of the frame, not only under an instrument
+        self.unseen = False
         # its own window, smaller than the AC trackers': see TrackerConfig.scene_lk_window
         self._lk = dict(winSize=(config.scene_lk_window, config.scene_lk_window),
                         maxLevel=config.lk_levels - 1,
@@ -116,6 +124,7 @@ class SceneMotion:
             if self.gap == 0:
                 self.anchor = (self.prev, self.points, self.ref_points)
             self.gap += 1
+            self.unseen = True
             self.lost = self.gap > cfg.scene_max_gap
             return None
         self.points, self.ref_points, self.h = found
@@ -131,6 +140,7 @@ class SceneMotion:
                     self.ref_points = np.vstack([self.ref_points, ref])
                 except np.linalg.LinAlgError:
                     pass
+        self.predictions += 1
         return self.predict(gray)
 
     def predict(self, gray: np.ndarray) -> Prediction:
@@ -142,12 +152,14 @@ class SceneMotion:
         area = geometry.polygon_area(poly)
         mask = geometry.polygon_mask(poly, gray.shape)
         visible = float(np.count_nonzero(mask)) / area if area > 0 else 0.0
+        if visible < cfg.scene_min_visible:
+            self.unseen = True
         if visible < cfg.scene_min_visible or not geometry.is_plausible_quad_warp(
                 self.h, self.ref_polygon, cfg.max_area_change):
             return Prediction(poly, 0.0, visible, False)
         score = appearance_score(gray, self.ref_smooth, self.h @ self.h_appearance, mask, cfg.scene_block,
                                  cfg.scene_block_ncc)
-        return Prediction(poly, score, visible, score >= cfg.scene_min_matched)
+        return Prediction(poly, score, visible, score >= cfg.scene_min_matched, plausible=True)
 
 
 def appearance_score(gray: np.ndarray, ref_smooth: np.ndarray, h: np.ndarray, mask: np.ndarray,

@@ -430,6 +430,8 @@ class Tracker:
         frame, whose appearance it must match (realtime), or by re-initialization."""
         lost = self._lost(self._track) if self._prev is not None else None
         self._transition("unseen", lost)
+        if self._scene is not None:  # the tissue may deform meanwhile (_worth_aligning)
+            self._scene.unseen = True
         return self._result(t0, claim=False)
 
     def _clean_appearance(self, track: Track, last_h):
@@ -457,16 +459,20 @@ class Tracker:
             if self._scene.lost:
                 self._scene = None  # the scene is gone for good: only template matching can help now
             return False
-        if not pred.accepted or not self._size_consistent(pred.polygon):
+        if not self._size_consistent(pred.polygon):
+            return False
+        if not pred.accepted and not self._worth_aligning(pred, p):
             return False
         polygon, score = pred.polygon, pred.score
-        if self.config.scene_align:
+        if self.config.scene_align or not pred.accepted:
             # claimed only if it looks as in the last good frame block by block (as a deformed
             # re-find must; this frame's instruments left out), where the scene's one homography
             # puts it or, when the tissue has deformed meanwhile, where aligning puts it
             found, _ = place_checked(self._scene.patch, self._scene.ref_polygon, self._scene.h, p, self.config,
                                      self._instruments(p, covering=True))
             if found is None or not self._size_consistent(found.polygon):
+                return False
+            if not pred.accepted and found.score < self.config.scene_deformed_min_score:
                 return False
             polygon, score = found.polygon, found.score
         mask = geometry.polygon_mask(polygon, p.gray.shape) & tissue_of_this_frame()
@@ -477,6 +483,19 @@ class Tracker:
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
+
+    def _worth_aligning(self, pred, p: Processed) -> bool:
+        """Whether to align the AC where the scene's homography puts it although it failed the
+        scene's appearance check (``pred``): after the AC was out of sight (a black-out, out of
+        view) the tissue may have deformed, which one homography cannot follow. On the first
+        prediction and every scene_deformed_every-th after, and only when instruments cover at
+        most scene_deformed_max_covered of it (see config.py for the figures that chose this)."""
+        cfg = self.config
+        if cfg.scene_deformed_every <= 0 or not pred.plausible or not self._scene.unseen or \
+                (self._scene.predictions - 1) % cfg.scene_deformed_every:
+            return False
+        covering = self._instruments(p, covering=True)
+        return covering is None or covered_fraction(covering, pred.polygon) <= cfg.scene_deformed_max_covered
 
     # ------------------------------------------------------------------------ shared parts
     def _instruments(self, p: Processed, covering: bool = False) -> Optional[np.ndarray]:

@@ -1,0 +1,97 @@
+"""Re-claiming tissue that deformed while it was unseen (TrackerConfig.scene_deformed_*): after the
+0.5 s black-out of the real-texture scene real3 (da Vinci bowel and fat under a known non-rigid
+warp), the scene's one homography puts the AC where only part of it looks as before; aligned
+there, it is claimed again at once, where the scene's own check alone waited 19 frames."""
+
+import numpy as np
+import pytest
+
+from softtrack.config import TrackerConfig
+from softtrack.geometry import polygon_jaccard
+from softtrack.sim import realwarp
+from softtrack import tracker as tracker_module
+from softtrack.tracker import Tracker
+
+FIRST, LAST = 160, 200
+
+
+@pytest.fixture(scope="module")
+def across_real3_blackout():
+    """real3's frames 160-200 (the black-out is 178-190; no instrument over the AC) and their truth."""
+    scene = realwarp.make_scene("real3")
+    rng = np.random.default_rng(0)
+    frames = [scene.render(i, rng) for i in range(FIRST, LAST + 1)]
+    blackout = [FIRST + k for k, (_, t) in enumerate(frames) if t.blackout]
+    assert blackout == list(range(178, 191))
+    assert all(t.instrument_fraction == 0 for _, t in frames[191 - FIRST:])
+    return frames
+
+
+def _after_blackout(frames, config):
+    """(frame, Jaccard against the truth) of every AC claimed after the black-out, and the number of
+    scene recoveries."""
+    tracker = Tracker(config)
+    try:
+        claimed = []
+        for k, (image, truth) in enumerate(frames):
+            result = tracker.init(image, truth.polygon) if k == 0 else tracker.update(image)
+            i = FIRST + k
+            if truth.blackout:
+                assert result.polygon is None, f"an AC claimed in black frame {i}"
+            elif i > 190 and result.polygon is not None:
+                claimed.append((i, polygon_jaccard(np.asarray(result.polygon), truth.polygon)))
+        return claimed, tracker.scene_recoveries
+    finally:
+        tracker.close()
+
+
+def test_tissue_deformed_during_a_blackout_is_claimed_again_at_once(across_real3_blackout):
+    claimed, _ = _after_blackout(across_real3_blackout, TrackerConfig())
+    assert claimed and claimed[0][0] <= 192, f"first claim after the black-out: {claimed[:1]}"
+    assert len(claimed) >= (LAST - 191 + 1) - 1
+    # measured: claimed on 191 at J 0.88, every frame after at 0.87-0.88
+    assert min(j for _, j in claimed) >= 0.8, claimed
+
+
+def test_without_aligning_the_scene_does_not_reclaim_it(across_real3_blackout):
+    """The scene's one homography alone: the AC it predicts fails the appearance check (the tissue
+    has deformed), so the scene re-claims nothing in these ten frames. Shows that the scene above
+    tests the new path, not the old one."""
+    _, recoveries = _after_blackout(across_real3_blackout, TrackerConfig(scene_deformed_every=0))
+    assert recoveries == 0
+
+
+def test_tissue_that_is_not_the_ac_any_more_is_not_claimed(across_real3_blackout, monkeypatch):
+    """After the black-out the tissue around the AC is as before, so the scene is followed, but the
+    AC's own tissue is another's (its box holds the frame's texture from elsewhere, flipped): the
+    AC the scene predicts there, aligned or not, must not look as before, and nothing may be
+    claimed."""
+    frames = []
+    for k, (image, truth) in enumerate(across_real3_blackout):
+        if FIRST + k > 190:
+            image = image.copy()
+            x0, y0 = np.floor(truth.polygon.min(axis=0)).astype(int) - 10
+            x1, y1 = np.ceil(truth.polygon.max(axis=0)).astype(int) + 10
+            h, w = y1 - y0, x1 - x0
+            elsewhere = image[:h, -w:] if x0 > image.shape[1] // 2 else image[-h:, -w:]
+            image[y0:y1, x0:x1] = elsewhere[::-1, ::-1]
+        frames.append((image, truth))
+    tried = []  # why each of the scene's ACs that were aligned and checked was refused
+    original = tracker_module.place_checked
+
+    def place_checked(*args, **kwargs):
+        found, why = original(*args, **kwargs)
+        tried.append(why)
+        return found, why
+
+    monkeypatch.setattr(tracker_module, "place_checked", place_checked)
+    claimed, recoveries = _after_blackout(frames, TrackerConfig())
+    assert claimed == [] and recoveries == 0, claimed
+    assert len(tried) >= 3 and "ok" not in tried, tried  # the path was taken, and refused
+
+
+def test_the_path_is_checked():
+    for bad in ({"scene_deformed_every": -1}, {"scene_deformed_max_covered": 1.5},
+                {"scene_deformed_min_score": -0.1}):
+        with pytest.raises(ValueError, match="scene_deformed"):
+            TrackerConfig(**bad)
