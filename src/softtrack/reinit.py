@@ -131,13 +131,84 @@ def dbscan_parameters(frame_size: Tuple[int, int], ac_area: float, n_templates: 
     return eps, max(config.dbscan_min_samples_floor, min_samples)
 
 
+#: the cells of neighbour_pairs' grid that may hold a point's neighbours, besides its own
+_NEIGHBOUR_CELLS = ((0, 1), (1, -1), (1, 0), (1, 1))  # the other four are these from the far side
+
+
+def neighbour_pairs(points: np.ndarray, eps: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j), i == j included, of ``points`` ((N, 2)) at most ``eps`` apart,
+    as two index arrays. The points are binned in cells ``eps`` wide, and only pairs in the same or
+    adjacent cells are measured. 938 matches like those of a re-initialization in `softtrack bench`
+    (800 around the AC, the rest anywhere) take 8 ms this way, 16 ms measuring all pairs in float32
+    blocks, 32 ms with a sweep over the points sorted by x; scikit-learn's whole DBSCAN 6 ms, and
+    for 2000 points spread over the frame 7 ms against 3 ms this way (22 Dec 2026, a slow host)."""
+    # cells a hair wider than eps: two points eps apart are then never two cells apart by rounding
+    cell = np.floor(points / (max(eps, 0.0) * (1.0 + 1e-6) + 1e-9)).astype(np.int64)
+    cell -= cell.min(axis=0)
+    width = int(cell[:, 1].max()) + 3  # a key's row stride: the neighbour offsets never wrap
+    key = cell[:, 0] * width + cell[:, 1] + 1
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    rows, cols = [], []
+    for dx, dy in ((0, 0),) + _NEIGHBOUR_CELLS:
+        target = sorted_key + dx * width + dy
+        lo = np.searchsorted(sorted_key, target, "left")
+        counts = np.searchsorted(sorted_key, target, "right") - lo
+        i = np.repeat(np.arange(len(order)), counts)
+        j = np.arange(len(i)) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(lo, counts)
+        a, b = order[i], order[j]
+        d = points[a] - points[b]
+        near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= eps * eps
+        a, b = a[near], b[near]
+        rows += [a] if (dx, dy) == (0, 0) else [a, b]  # the far side's pairs are these reversed
+        cols += [b] if (dx, dy) == (0, 0) else [b, a]
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def dbscan(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """DBSCAN (Ester et al. 1996) cluster labels of ``points`` ((N, 2)), -1 for noise: the labels
+    scikit-learn's ``DBSCAN(eps, min_samples)`` gives (a neighbourhood is within ``eps``
+    inclusive and counts the point itself; a point with at least ``min_samples`` is a core
+    point; a border point joins the first cluster found; clusters are numbered in the order of
+    their first point).
+
+    In numpy, not scikit-learn: importing scikit-learn in the realtime worker's thread is 1-2 s of
+    Python that holds the interpreter lock, and it made the tracker's frames 1-13 of a track take
+    25-157 ms instead of 11-19 (`softtrack bench`'s sequence, 22 Dec 2026)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    n = len(pts)
+    labels = np.full(n, -1, np.int64)
+    if n == 0:
+        return labels
+    rows, cols = neighbour_pairs(pts, eps)
+    core = np.bincount(rows, minlength=n) >= min_samples
+    # the core points' clusters: each takes the smallest index linked to it, with pointer jumping,
+    # until none changes; a cluster is then labelled by its first point, as it is found first
+    linked = core[rows] & core[cols]
+    a, b = rows[linked], cols[linked]
+    root = np.arange(n)
+    while True:
+        lower = root.copy()
+        np.minimum.at(lower, a, root[b])
+        lower = lower[lower]
+        if np.array_equal(lower, root):
+            break
+        root = lower
+    # a border point joins the cluster found first (the smallest root) among its core neighbours
+    border = ~core[rows] & core[cols]
+    joined = np.full(n, n)
+    np.minimum.at(joined, rows[border], root[cols[border]])
+    first = np.where(core, root, joined)
+    member = first < n
+    labels[member] = np.unique(first[member], return_inverse=True)[1]
+    return labels
+
+
 def largest_cluster(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
     """Boolean mask of the points in DBSCAN's largest cluster (all False when there is none)."""
     if len(points) < min_samples:
         return np.zeros(len(points), bool)
-    from sklearn.cluster import DBSCAN  # scikit-learn takes ~1-2 s to import: paid on first use, not at node start
-
-    labels = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(points)
+    labels = dbscan(points, eps, min_samples)
     valid = labels[labels >= 0]
     if len(valid) == 0:
         return np.zeros(len(points), bool)

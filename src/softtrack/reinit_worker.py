@@ -152,9 +152,6 @@ class ReinitWorker:
     # -- the worker thread
     def _run(self):
         cfg = self.config
-        # scikit-learn (DBSCAN) is imported here, in the background, rather than by whoever imports
-        # softtrack (a node would start ~2 s later) or by the first re-initialization (late by as much)
-        import sklearn.cluster  # noqa: F401
         if cfg.worker_nice > 0:
             lower_current_thread(cfg.worker_nice)
         detector = make_detector(cfg)

@@ -616,9 +616,10 @@ def warm_up(config: TrackerConfig, size: Tuple[int, int] = (640, 360), timeout: 
     returns the seconds it took.
 
     A long-running process (the ROS node) calls this before its first real frame: the first
-    frames of a fresh tracker otherwise pay for the worker's import of scikit-learn (which holds
-    the GIL for about a second while the tracking thread waits on it) and for OpenCV's first-call
-    set-ups, 30-140 ms stalls on the first second of a stream.  ``size`` is the input frame size
+    frames of a fresh tracker otherwise pay for OpenCV's and the detector's first-call set-ups.
+    (It was written when the worker imported scikit-learn, which held the GIL for about a second
+    while the tracking thread waited on it: 30-140 ms stalls on the first second of a stream. DBSCAN
+    is now softtrack.reinit.dbscan, and nothing imports scikit-learn.)  ``size`` is the input frame size
     (width, height; ValueError unless two whole numbers >= 32); the clip is random colour texture,
     so no data file is needed."""
     try:

@@ -157,6 +157,35 @@ def test_dbscan_parameters_follow_frame_and_ac_size():
     assert n3 == cfg.dbscan_min_samples_floor
 
 
+def test_dbscan_gives_scikit_learns_labels():
+    """softtrack's numpy DBSCAN against scikit-learn's, label for label: clusters of matches with
+    noise, duplicates (a frame feature matched by several templates), points exactly eps apart,
+    border points between two clusters, and all-noise and single-cluster cases."""
+    from sklearn.cluster import DBSCAN
+
+    rng = np.random.default_rng(7)
+    cases = []
+    for _ in range(40):
+        k = rng.integers(1, 5)
+        blobs = [rng.normal(rng.uniform(0, 300, 2), rng.uniform(2, 15), (rng.integers(3, 80), 2)) for _ in range(k)]
+        pts = np.vstack(blobs + [rng.uniform(0, 300, (rng.integers(0, 60), 2))])
+        pts = np.vstack([pts, pts[rng.integers(0, len(pts), 10)]])  # duplicates
+        cases.append((np.round(pts), float(rng.uniform(4, 20)), int(rng.integers(2, 15))))
+    line = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [15.0, 0.0]])  # neighbours exactly eps apart
+    cases.append((line, 5.0, 2))
+    bridge = np.vstack([[[0, 0]] * 3, [[6, 0]], [[12, 0]] * 3]).astype(float)  # one border point, two clusters
+    cases.append((bridge, 6.0, 3))
+    cases.append((np.array([[0.0, 0.0], [100.0, 100.0]]), 5.0, 2))  # noise only
+    cases.append((rng.normal(0, 1, (1200, 2)), 0.5, 8))  # more than one block of rows
+    n_clusters = []
+    for pts, eps, min_samples in cases:
+        expected = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(pts)
+        np.testing.assert_array_equal(reinit.dbscan(pts, eps, min_samples), expected)
+        n_clusters.append(expected.max() + 1)
+    assert min(n_clusters) == 0 and max(n_clusters) >= 3  # the cases span none to several
+    assert len(reinit.dbscan(np.zeros((0, 2)), 5.0, 3)) == 0
+
+
 def test_largest_cluster_and_reliability_index():
     rng = np.random.default_rng(1)
     big = rng.normal([100, 100], 5, (60, 2))
@@ -221,7 +250,9 @@ def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
 def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
     """warm_up (called by the tracker node before its first frame) goes through init, tracking and
     a re-initialization on a synthetic clip, then stops its worker.  In a fresh interpreter, so that
-    what it imported is its doing."""
+    what it imported is its doing. scikit-learn is not among it: its import holds the interpreter
+    lock for 1-2 s, and in the worker's thread it stalled the tracker's first frames (DBSCAN is
+    softtrack.reinit.dbscan)."""
     import subprocess
     import sys
 
@@ -235,7 +266,7 @@ def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
             "      [th.name for th in threading.enumerate() if th.name == 'softtrack-reinit'])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["True", "True", "True", "[]"], out.stdout
+    assert out.stdout.split() == ["True", "True", "False", "[]"], out.stdout
 
 
 @pytest.mark.parametrize("size", [640, [640], [640, 360, 3], ["a", 360], [0, 360], [-640, 360], None])

@@ -81,8 +81,9 @@ from softtrack.ros.reinit_pacing import ReinitPacing
 from softtrack.ros.seq_gaps import SeqGaps, publisher_of
 from softtrack.srv import SetConstraintResponse
 
-# softtrack.tracker pulls in scikit-learn, seconds on a loaded machine: TrackerNode.start() imports
-# it once the services and the watchdog are up, so that a restarted node answers sooner
+# softtrack.tracker pulls in OpenCV and the tracker's modules (it once pulled in scikit-learn too),
+# seconds on a loaded machine: TrackerNode.start() imports it once the services and the watchdog
+# are up, so that a restarted node answers sooner
 FrameError = Tracker = None
 
 #: recent frames kept so that a polygon drawn on an older frame can be applied where it was drawn
