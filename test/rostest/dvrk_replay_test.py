@@ -105,7 +105,16 @@ class DvrkReplayTest(unittest.TestCase):
         # constraint points: same stamp as a constraint, camera frame, inside the true AC region
         fx, fy, cx, cy = info.K[0], info.K[4], info.K[2], info.K[5]
         inside, total = 0, 0
+        # the bag gate waits for the pipeline's subscriptions, not for this test's: a constraint
+        # published before this test's subscription was connected never reaches it, while that
+        # frame's cloud, made later, may. Only clouds older than the first constraint received are
+        # left out (a frame or two when the tracker node warms up quickly: CI, 22 Dec)
+        first = min(got) if got else 0
+        early = sorted(s for s in pts if s < first)
+        self.assertLessEqual(len(early), 5, f"{len(early)} clouds before the first constraint received")
         for stamp, (frame_id, xyz) in pts.items():
+            if stamp < first:
+                continue
             self.assertIn(stamp, got)
             self.assertFalse(frame_id.startswith("/"))
             truth = gt.get(stamp)
