@@ -203,3 +203,19 @@ def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: flo
         return False
     # orientation must be preserved (no mirror image)
     return signed_area(poly) * signed_area(moved) > 0
+
+
+def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` in float64 by OpenCV's single-threaded GEMM.  numpy's goes to OpenBLAS, whose
+    second thread the shared 2-core machine often has not scheduled: products of a few hundred
+    thousand flops then waited milliseconds (a fit took 20 ms of wall clock for 3 ms of CPU)."""
+    return cv2.gemm(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), 1.0, None, 0.0)
+
+
+def squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M, N) squared distances between the rows of ``a`` (M, 2) and ``b`` (N, 2), in float64, by
+    |a|^2 + |b|^2 - 2 a.b (a tenth of the time of broadcasting the differences); never negative."""
+    a = np.asarray(a, np.float64).reshape(-1, 2)
+    b = np.asarray(b, np.float64).reshape(-1, 2)
+    d2 = (a * a).sum(axis=1)[:, None] + (b * b).sum(axis=1)[None, :] - 2.0 * matmul(a, b.T)
+    return np.maximum(d2, 0.0)

@@ -174,7 +174,7 @@ def locally_consistent(ref: np.ndarray, residual: np.ndarray, threshold: float,
         return np.zeros(n, bool)
     k = min(_NEIGHBOURS, n - 1)
     pts = ref.astype(np.float64)
-    d2 = _squared_distances(pts, pts)
+    d2 = geometry.squared_distances(pts, pts)
     np.fill_diagonal(d2, np.inf)
     nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
     dist = np.sqrt(np.take_along_axis(d2, nearest, axis=1))
@@ -201,8 +201,8 @@ def _mls_field(p: np.ndarray, r: np.ndarray, softening: float):
 
     def field(u: np.ndarray) -> np.ndarray:
         u = np.asarray(u, np.float64).reshape(-1, 2) - c
-        w = 1.0 / (_squared_distances(u, p) + s2)  # (M, N)
-        m = _matmul(w, moments)
+        w = 1.0 / (geometry.squared_distances(u, p) + s2)  # (M, N)
+        m = geometry.matmul(w, moments)
         m = m[:, 1:] / m[:, :1]
         ps, qs = m[:, 0:2], m[:, 2:4]
         axx = m[:, 4] - ps[:, 0] ** 2
@@ -236,7 +236,7 @@ def _tps_field(p: np.ndarray, r: np.ndarray, scale: float, smoothing: float):
     c = p.mean(axis=0)
     x = (p - c) / scale
     n = len(x)
-    k = _tps_kernel(_squared_distances(x, x))
+    k = _tps_kernel(geometry.squared_distances(x, x))
     system = np.zeros((n + 3, n + 3))
     system[:n, :n] = k + smoothing * np.eye(n)
     system[:n, n] = system[n, :n] = 1.0
@@ -253,24 +253,10 @@ def _tps_field(p: np.ndarray, r: np.ndarray, scale: float, smoothing: float):
 
     def field(u: np.ndarray) -> np.ndarray:
         y = (np.asarray(u, np.float64).reshape(-1, 2) - c) / scale
-        ky = _tps_kernel(_squared_distances(y, x))
-        return _matmul(ky, w) + a[0] + _matmul(y, a[1:])
+        ky = _tps_kernel(geometry.squared_distances(y, x))
+        return geometry.matmul(ky, w) + a[0] + geometry.matmul(y, a[1:])
 
     return field
-
-
-def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b`` in float64 by OpenCV's single-threaded GEMM.  numpy's goes to OpenBLAS, whose
-    second thread the shared 2-core machine often has not scheduled: products of a few hundred
-    thousand flops then waited milliseconds (a fit took 20 ms of wall clock for 3 ms of CPU)."""
-    return cv2.gemm(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64), 1.0, None, 0.0)
-
-
-def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(M, N) squared distances between the rows of ``a`` (M, 2) and ``b`` (N, 2), by
-    |a|^2 + |b|^2 - 2 a.b (a tenth of the time of broadcasting the differences); never negative."""
-    d2 = (a * a).sum(axis=1)[:, None] + (b * b).sum(axis=1)[None, :] - 2.0 * _matmul(a, b.T)
-    return np.maximum(d2, 0.0)
 
 
 def _tps_kernel(d2: np.ndarray) -> np.ndarray:

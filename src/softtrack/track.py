@@ -193,7 +193,9 @@ def ac_size(tr: Track) -> float:
 
 def far_from_trackers(points: np.ndarray, trackers: np.ndarray, radius: float) -> np.ndarray:
     """(N,) bool: which of ``points`` have none of ``trackers`` within ``radius`` px."""
-    return ((points[:, None, :] - trackers[None, :, :]) ** 2).sum(axis=2).min(axis=1) > radius * radius
+    if len(trackers) == 0:
+        return np.ones(len(points), bool)
+    return geometry.squared_distances(points, trackers).min(axis=1) > radius * radius
 
 
 def hidden_anchors(tr: Track, before: np.ndarray, after: np.ndarray, covering: Optional[np.ndarray],
