@@ -335,8 +335,8 @@ class TrackerConfig:
     #: realtime: when the scene's one homography puts the AC where it does not look as before
     #: (scene_min_matched fails) after the AC was out of sight (a black-out, out of view: the
     #: tissue may have deformed meanwhile), it is aligned there anyway
-    #: (softtrack.reinit.place_checked) on the first frame the scene is followed again and every
-    #: scene_deformed_every-th after (0: never), if instruments cover at most
+    #: (softtrack.reinit.place_checked) on every scene_deformed_every-th frame the scene is
+    #: followed since the AC was lost, the first included (0: never), if instruments cover at most
     #: scene_deformed_max_covered of it, and claimed only if at least scene_deformed_min_score
     #: of its blocks match (stricter than a re-find's refind_min_blocks). Chosen on the tuning
     #: scenes real1/real2 (tools/loss_reasons.py --fps 25, 22 Dec 2026; docs/results.md,

@@ -138,10 +138,12 @@ _NEIGHBOUR_CELLS = ((0, 1), (1, -1), (1, 0), (1, 1))  # the other four are these
 def neighbour_pairs(points: np.ndarray, eps: float) -> Tuple[np.ndarray, np.ndarray]:
     """Every ordered pair (i, j), i == j included, of ``points`` ((N, 2)) at most ``eps`` apart,
     as two index arrays. The points are binned in cells ``eps`` wide, and only pairs in the same or
-    adjacent cells are measured. 938 matches like those of a re-initialization in `softtrack bench`
-    (800 around the AC, the rest anywhere) take 8 ms this way, 16 ms measuring all pairs in float32
-    blocks, 32 ms with a sweep over the points sorted by x; scikit-learn's whole DBSCAN 6 ms, and
-    for 2000 points spread over the frame 7 ms against 3 ms this way (22 Dec 2026, a slow host)."""
+    adjacent cells are measured. tools/bench_dbscan.py (22 Dec 2026, host reference 3.1 ms): 938
+    matches like those of a re-initialization in `softtrack bench` (800 around the AC, the rest
+    anywhere) 8.1 ms for the whole dbscan, scikit-learn's 5.2 ms; 2000 points spread over the frame
+    2.1 ms, scikit-learn's 6.0 ms. The two ways tried before, measuring all pairs in float32
+    blocks and a sweep over the points sorted by x, took 16 and 32 ms for the pairs of the 938
+    (throwaway timings on a slower host)."""
     # cells a hair wider than eps: two points eps apart are then never two cells apart by rounding
     cell = np.floor(points / (max(eps, 0.0) * (1.0 + 1e-6) + 1e-9)).astype(np.int64)
     cell -= cell.min(axis=0)

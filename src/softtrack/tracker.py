@@ -487,8 +487,9 @@ class Tracker:
     def _worth_aligning(self, pred, p: Processed) -> bool:
         """Whether to align the AC where the scene's homography puts it although it failed the
         scene's appearance check (``pred``): after the AC was out of sight (a black-out, out of
-        view) the tissue may have deformed, which one homography cannot follow. On the first
-        prediction and every scene_deformed_every-th after, and only when instruments cover at
+        view) the tissue may have deformed, which one homography cannot follow. On the scene's
+        first prediction since the loss and every scene_deformed_every-th after (a loss at a
+        black-out: its first frame after it), and only when instruments cover at
         most scene_deformed_max_covered of it (see config.py for the figures that chose this)."""
         cfg = self.config
         if cfg.scene_deformed_every <= 0 or not pred.plausible or not self._scene.unseen or \

@@ -176,7 +176,7 @@ def test_dbscan_gives_scikit_learns_labels():
     bridge = np.vstack([[[0, 0]] * 3, [[6, 0]], [[12, 0]] * 3]).astype(float)  # one border point, two clusters
     cases.append((bridge, 6.0, 3))
     cases.append((np.array([[0.0, 0.0], [100.0, 100.0]]), 5.0, 2))  # noise only
-    cases.append((rng.normal(0, 1, (1200, 2)), 0.5, 8))  # more than one block of rows
+    cases.append((rng.normal(0, 1, (1200, 2)), 0.5, 8))  # dense: many points a cell, most of them core
     n_clusters = []
     for pts, eps, min_samples in cases:
         expected = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(pts)
