@@ -8,9 +8,11 @@
 
 Prints one line per frame (every N-th with ``--every``): frame, visibility, the instrument's share
 of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or there is no truth) and,
-on the frame a tracking step failed, its reason (``Tracker.last_failure``). Then the mean Jaccard
-while visible (unclaimed frames 0), the count of each reason, and the spans of frames claimed below
-``--bad`` Jaccard (wrong ACs marked valid) and their count. Frames are fed as fast as they are
+on the frame a tracking step failed, its reason (``Tracker.last_failure``), on the frame the AC is
+claimed again after a loss, how ("by the scene": the scene's motion, ``Tracker.scene_recoveries``;
+"by templates": a re-initialization) and the reliability index it was claimed with. Then the mean Jaccard while visible (unclaimed frames 0), the
+count of each reason, the count of re-claims by how and whether they were right (a re-claim below
+``--bad`` is wrong), and the spans of frames claimed below ``--bad`` Jaccard (wrong ACs marked valid) and their count. Frames are fed as fast as they are
 tracked unless ``--fps`` paces them as ``softtrack track`` does (25 for the scenes): the realtime
 mode's background worker races unpaced frames differently, so only paced figures are the CLI's.
 A diagnostic: it asserts nothing.
@@ -72,11 +74,15 @@ def main(argv=None) -> int:
         return 2
     tracker = Tracker(config)
     scores, reasons, bad = [], collections.Counter(), []
+    reclaims = collections.Counter()  # (how, "right"/"wrong") of each frame the AC was claimed again
+    claimed_before = True
     start = time.perf_counter()
     try:
         for i, (path, gt) in enumerate(zip(frames, truth)):
             frame = cv2.imread(str(path))  # read as each comes, as softtrack track reads its folder
             wait_until_due(start, i, args.fps)
+            scene_before = tracker.scene_recoveries
+            refinds_before = sum(o.accepted for o in tracker.reinit_history)
             result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
             jac = None
             if gt["polygon"] and result.polygon is not None:
@@ -89,6 +95,15 @@ def main(argv=None) -> int:
             tracker.last_failure = ""  # so that each reason is printed on the frame it failed
             if why:
                 reasons[why] += 1
+            if i and result.polygon is not None and not claimed_before:
+                how = ("by the scene" if tracker.scene_recoveries > scene_before else
+                       "by templates" if sum(o.accepted for o in tracker.reinit_history) > refinds_before
+                       else "by ?")
+                reclaims[how, "wrong" if jac is not None and jac < args.bad else "right"] += 1
+                # never on a frame that failed: nothing is claimed there
+                reliability = "-" if result.reliability is None else f"{result.reliability:.2f}"
+                why = f"claimed again {how}, reliability {reliability}"
+            claimed_before = result.polygon is not None
             if i % args.every == 0 or why:
                 print(i, gt["visibility"], f"{gt.get('instrument_fraction', 0.0):.2f}", result.phase,
                       "-" if jac is None else f"{jac:.3f}", why)
@@ -96,6 +111,8 @@ def main(argv=None) -> int:
         tracker.close()
     print(f"mean Jaccard while visible {np.mean(scores):.3f} over {len(scores)} frames")
     print("losses:", dict(reasons) or "none")
+    print("claimed again (how, right or below --bad):",
+          ", ".join(f"{h} {r} {n}" for (h, r), n in sorted(reclaims.items())) or "never")
     print(f"claimed below J {args.bad} ({len(bad)} frames):",
           ", ".join(f"{a}-{b}" for a, b in spans(bad)) or "none")
     return 0

@@ -5,6 +5,7 @@ Polygons are ``(N, 2)`` float arrays of ``(x, y)`` pixel coordinates, vertices i
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Sequence, Tuple
 
 import cv2
@@ -32,7 +33,9 @@ def as_polygon(points: Sequence[Sequence[float]]) -> np.ndarray:
 def signed_area(poly: np.ndarray) -> float:
     """Shoelace area, positive for counter-clockwise vertices (in x-right, y-up axes)."""
     x, y = poly[:, 0], poly[:, 1]
-    return float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0
+    # the next vertex's coordinates by concatenating two slices: what np.roll(., -1) gives, at a
+    # quarter of its cost (it is taken ten times a tracked frame)
+    return float(np.dot(x, np.concatenate((y[1:], y[:1]))) - np.dot(y, np.concatenate((x[1:], x[:1])))) / 2.0
 
 
 def polygon_area(poly: np.ndarray) -> float:
@@ -71,6 +74,16 @@ def _segments_cross(p1, p2, q1, q2) -> bool:
             or (o3 == 0 and on_segment(q1, q2, p1)) or (o4 == 0 and on_segment(q1, q2, p2)))
 
 
+@functools.lru_cache(maxsize=16)
+def _non_adjacent_pairs(n: int) -> np.ndarray:
+    """(n, n) bool, read-only: the pairs (i, j) of a closed polygon's edges that are not neighbours,
+    each once (j >= i + 2, and not the first edge with the closing one)."""
+    pairs = np.triu(np.ones((n, n), bool), k=2)
+    pairs[0, n - 1] = False
+    pairs.flags.writeable = False
+    return pairs
+
+
 def is_self_intersecting(poly: np.ndarray) -> bool:
     """True when two non-adjacent edges of the closed polygon meet (cross or touch).
 
@@ -81,14 +94,14 @@ def is_self_intersecting(poly: np.ndarray) -> bool:
     n = len(poly)
     if n < 4:
         return False  # a triangle's edges are all adjacent
-    i, j = np.triu_indices(n, k=2)  # j >= i + 2: not the next edge
-    keep = ~((i == 0) & (j == n - 1))  # nor the closing edge, adjacent to the first
     start, end = poly, np.roll(poly, -1, axis=0)
-    # only edges whose bounding boxes overlap can meet: for a drawn outline, a few pairs of the N^2
+    # only edges whose bounding boxes overlap can meet: for a drawn outline, a few pairs of the
+    # N^2, found on the N x N table of overlaps (faster than listing every pair: the tracker checks
+    # a 96-vertex AC on every frame)
     lo, hi = np.minimum(start, end) - 1e-12, np.maximum(start, end) + 1e-12
-    i, j = i[keep], j[keep]
-    near = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
-    i, j = i[near], j[near]
+    near = ((lo[:, None, 0] <= hi[None, :, 0]) & (lo[None, :, 0] <= hi[:, None, 0])
+            & (lo[:, None, 1] <= hi[None, :, 1]) & (lo[None, :, 1] <= hi[:, None, 1]))
+    i, j = np.nonzero(near & _non_adjacent_pairs(n))
     p1, p2, q1, q2 = start[i], end[i], start[j], end[j]
 
     def orient(a, b, c):

@@ -283,8 +283,11 @@ def densify(polygon: np.ndarray, max_vertices: int = _MAX_VERTICES) -> np.ndarra
     lengths = np.linalg.norm(edges, axis=1)
     spacing = max(lengths.sum() / (max_vertices - n), _MIN_SPACING)
     splits = np.maximum(1, np.floor(lengths / spacing).astype(int))
-    out = [poly[i] + edges[i] * (np.arange(splits[i])[:, None] / splits[i]) for i in range(n)]
-    return np.vstack(out)
+    # vertex k of edge i is poly[i] + edges[i] * k / splits[i]: all edges at once (a loop over
+    # the edges cost 0.5 ms of every tracked frame)
+    edge = np.repeat(np.arange(n), splits)
+    k = np.arange(len(edge)) - np.repeat(np.cumsum(splits) - splits, splits)
+    return poly[edge] + edges[edge] * (k / splits[edge])[:, None]
 
 
 def is_simple(polygon: np.ndarray) -> bool:
