@@ -431,7 +431,14 @@ class TrackerConfig:
     #: the hour-long soak the AC drifted off the tissue it was drawn on. With a bound, templates
     #: enter the buffer only from ACs fewer hops away than the bound, and a scene recovery that
     #: would exceed it is not made (template re-initialization then re-finds the AC from them).
-    max_refind_hops: int = 2
+    #: 1: every re-found AC comes from templates of the surgeon's own track. Chosen on the tuning
+    #: scene real1 (tools/loss_reasons.py --fps 25, 23 Dec): with 2, 4 of 55 template re-finds in
+    #: 12 runs were claimed at J 0.57-0.70, all from templates of an AC found again before (2 hops;
+    #: reliabilities 0.76-0.90, as the right ones' 0.72-1.00), mean J 0.673 and 56 frames claimed
+    #: below J 0.7 a run (18 runs); with 1, none of 47 re-finds in 14 runs on the real and simulated
+    #: scenes, real1 0.667-0.756 (mean 0.71, 32 such frames a run, 5 runs), real2 0.624 against
+    #: 0.603; held out real3 0.835 / real4 0.668 against 0.830 / 0.670; simulator within 0.01.
+    max_refind_hops: int = 1
     #: realtime: the most frames of the tracking thread's log one step of the worker's catch-up
     #: (following a re-found AC from the frame it was found in to the newest) may skip. It follows
     #: every frame while it is fewer than 8 behind, as at 25 Hz, and strides once further behind: the
