@@ -8,11 +8,13 @@
 
 Prints one line per frame (every N-th with ``--every``): frame, visibility, the instrument's share
 of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or there is no truth) and,
-on the frame a tracking step failed, its reason (``Tracker.last_failure``), on the frame the AC is
+on the frame a tracking step failed, its reason (``Tracker.last_failure``); on the frame the AC is
 claimed again after a loss, how ("by the scene": the scene's motion, ``Tracker.scene_recoveries``;
-"by templates": a re-initialization) and the reliability index it was claimed with. Then the mean Jaccard while visible (unclaimed frames 0), the
+"by templates": a re-initialization), the reliability index it was claimed with and its re-finds
+from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0), the
 count of each reason, the count of re-claims by how and whether they were right (a re-claim below
-``--bad`` is wrong), and the spans of frames claimed below ``--bad`` Jaccard (wrong ACs marked valid) and their count. Frames are fed as fast as they are
+``--bad`` is wrong), and the spans of frames claimed below ``--bad`` Jaccard (wrong ACs marked
+valid) and their count. Frames are fed as fast as they are
 tracked unless ``--fps`` paces them as ``softtrack track`` does (25 for the scenes): the realtime
 mode's background worker races unpaced frames differently, so only paced figures are the CLI's.
 A diagnostic: it asserts nothing.
@@ -102,7 +104,7 @@ def main(argv=None) -> int:
                 reclaims[how, "wrong" if jac is not None and jac < args.bad else "right"] += 1
                 # never on a frame that failed: nothing is claimed there
                 reliability = "-" if result.reliability is None else f"{result.reliability:.2f}"
-                why = f"claimed again {how}, reliability {reliability}"
+                why = f"claimed again {how}, reliability {reliability}, hops {result.refind_hops}"
             claimed_before = result.polygon is not None
             if i % args.every == 0 or why:
                 print(i, gt["visibility"], f"{gt.get('instrument_fraction', 0.0):.2f}", result.phase,

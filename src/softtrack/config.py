@@ -68,14 +68,14 @@ class TrackerConfig:
     #: on the three channels, then gray: the thesis, and the default), "lightness" (Lab's L only) or
     #: "gray" (the gray image). The one-channel variants save the Lab -> BGR conversion and two
     #: thirds of the gamma and blur (~2 ms a frame at 640x360 on one core; `softtrack bench`
-    #: median 12.4-13.9 ms with "lightness", 14.8-16.7 with "color", 23 Dec). On the tuning scenes real1/real2
-    #: (tools/loss_reasons.py --fps 25, 6-10 paced runs each, 23 Dec) "lightness" gave mean J
-    #: 0.671 / 0.613, "color" 0.671 / 0.603, "gray" 0.683 / 0.603, each within the spread of
-    #: runs of one variant on real1 (0.57-0.77); and with "lightness"
-    #: the AC of test_instruments' real clip grows by 35 % on the frame the irrigator leaves and
-    #: stays at J 0.70 (claimed), and holding the occlusion prior one frame longer, which cures
-    #: that, made a wrong template re-find on the simulator's exp4 (J 0.62, 125 frames). Kept
-    #: "color" (docs/results.md, "The enhancement on one channel").
+    #: median 12.4-13.9 ms with "lightness", 14.8-16.7 with "color", 23 Dec). On the tuning
+    #: scenes real1/real2 (tools/loss_reasons.py --fps 25, 6-10 paced runs each, 23 Dec)
+    #: "lightness" gave mean J 0.671 / 0.613, "color" 0.671 / 0.603, "gray" 0.683 / 0.603, each
+    #: within the spread of runs of one variant on real1 (0.57-0.77); and with "lightness" the AC
+    #: of test_instruments' real clip grows by 35 % on the frame the irrigator leaves and stays at
+    #: J 0.70 (claimed), and holding the occlusion prior one frame longer, which cures that, made a
+    #: wrong template re-find on the simulator's exp4 (J 0.62, 125 frames). Kept "color"
+    #: (docs/results.md, "The enhancement on one channel").
     enhance_on: str = "color"
     clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab, or on the gray image
     clahe_tiles: int = 8  #: CLAHE tile grid (tiles x tiles)

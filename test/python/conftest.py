@@ -35,6 +35,26 @@ def blackout_sequence():
     return make_sequence(70, Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0)]), blackouts=[(25, 30)])
 
 
+#: the frames of the real-texture scene real3 around its 0.5 s black-out (178-190)
+REAL3_BLACKOUT_FRAMES = (160, 200)
+
+
+@pytest.fixture(scope="session")
+def real3_across_blackout():
+    """real3's frames 160-200 (the black-out is 178-190; no instrument over the AC after it):
+    [(image, truth)], rendered once for the tests that follow the AC across it."""
+    from softtrack.sim import realwarp
+
+    first, last = REAL3_BLACKOUT_FRAMES
+    scene = realwarp.make_scene("real3")
+    rng = np.random.default_rng(0)
+    frames = [scene.render(i, rng) for i in range(first, last + 1)]
+    blackout = [first + k for k, (_, t) in enumerate(frames) if t.blackout]
+    assert blackout == list(range(178, 191))
+    assert all(t.instrument_fraction == 0 for _, t in frames[191 - first:])
+    return frames
+
+
 def run_cli(*args, cwd=None):
     """`python -m softtrack ARGS` with the venv's python, as a user would run it."""
     return subprocess.run([sys.executable, "-m", "softtrack", *map(str, args)], cwd=cwd,

@@ -26,23 +26,17 @@ def test_spans_are_runs_of_consecutive_frames():
     assert loss_reasons.spans([]) == []
 
 
-def test_says_how_the_ac_was_claimed_again_after_a_blackout(tmp_path):
+def test_says_how_the_ac_was_claimed_again_after_a_blackout(real3_across_blackout, tmp_path):
     """real3's frames 160-200 as a scene folder (its 0.5 s black-out is 178-190): the tool names
     the frame the AC is claimed again and how (the scene's motion finds it on the first frame
     after the black-out, test_scene_deformed), and counts it as right in its summary."""
     import json
 
     import cv2
-    import numpy as np
 
-    from softtrack.sim import realwarp
-
-    scene = realwarp.make_scene("real3")
-    rng = np.random.default_rng(0)
     (tmp_path / "left").mkdir()
     with open(tmp_path / "gt.jsonl", "w") as gt:
-        for k, i in enumerate(range(160, 201)):
-            image, truth = scene.render(i, rng)
+        for k, (image, truth) in enumerate(real3_across_blackout):
             cv2.imwrite(str(tmp_path / "left" / f"{k:06d}.png"), image)
             if k == 0:
                 (tmp_path / "polygon.json").write_text(json.dumps({"polygon": truth.polygon.tolist()}))
@@ -55,6 +49,7 @@ def test_says_how_the_ac_was_claimed_again_after_a_blackout(tmp_path):
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     again = [line.split() for line in lines if "claimed again by the scene, reliability" in line]
+    assert again and again[0][-2:] == ["hops", "1"], again  # one re-find from the drawing
     assert again, out.stdout
     frame, _, _, phase, jaccard = again[0][:5]
     assert 191 - 160 <= int(frame) <= 192 - 160 and phase == "tracking" and float(jaccard) >= 0.8, again

@@ -11,25 +11,12 @@ import pytest
 
 from softtrack.config import TrackerConfig
 from softtrack.geometry import polygon_jaccard
-from softtrack.sim import realwarp
 from softtrack import tracker as tracker_module
 from softtrack.tracker import Tracker
 
-from conftest import run_cli
+from conftest import REAL3_BLACKOUT_FRAMES, run_cli
 
-FIRST, LAST = 160, 200
-
-
-@pytest.fixture(scope="module")
-def across_real3_blackout():
-    """real3's frames 160-200 (the black-out is 178-190; no instrument over the AC) and their truth."""
-    scene = realwarp.make_scene("real3")
-    rng = np.random.default_rng(0)
-    frames = [scene.render(i, rng) for i in range(FIRST, LAST + 1)]
-    blackout = [FIRST + k for k, (_, t) in enumerate(frames) if t.blackout]
-    assert blackout == list(range(178, 191))
-    assert all(t.instrument_fraction == 0 for _, t in frames[191 - FIRST:])
-    return frames
+FIRST, LAST = REAL3_BLACKOUT_FRAMES
 
 
 def _ac_tissue_replaced(frames):
@@ -85,28 +72,28 @@ def _after_blackout(frames, config):
         tracker.close()
 
 
-def test_tissue_deformed_during_a_blackout_is_claimed_again_at_once(across_real3_blackout):
-    claimed, _ = _after_blackout(across_real3_blackout, TrackerConfig())
+def test_tissue_deformed_during_a_blackout_is_claimed_again_at_once(real3_across_blackout):
+    claimed, _ = _after_blackout(real3_across_blackout, TrackerConfig())
     assert claimed and claimed[0][0] <= 192, f"first claim after the black-out: {claimed[:1]}"
     assert len(claimed) >= (LAST - 191 + 1) - 1
     # measured: claimed on 191 at J 0.88, every frame after at 0.87-0.88
     assert min(j for _, j in claimed) >= 0.8, claimed
 
 
-def test_without_aligning_the_scene_does_not_reclaim_it(across_real3_blackout):
+def test_without_aligning_the_scene_does_not_reclaim_it(real3_across_blackout):
     """The scene's one homography alone: the AC it predicts fails the appearance check (the tissue
     has deformed), so the scene re-claims nothing in these ten frames. Shows that the scene above
     tests the new path, not the old one."""
-    _, recoveries = _after_blackout(across_real3_blackout, TrackerConfig(scene_deformed_every=0))
+    _, recoveries = _after_blackout(real3_across_blackout, TrackerConfig(scene_deformed_every=0))
     assert recoveries == 0
 
 
-def test_tissue_that_is_not_the_ac_any_more_is_not_claimed(across_real3_blackout, monkeypatch):
+def test_tissue_that_is_not_the_ac_any_more_is_not_claimed(real3_across_blackout, monkeypatch):
     """After the black-out the tissue around the AC is as before, so the scene is followed, but the
     AC's own tissue is another's (its box holds the frame's texture from elsewhere, flipped): the
     AC the scene predicts there, aligned or not, must not look as before, and nothing may be
     claimed."""
-    frames = _ac_tissue_replaced(across_real3_blackout)
+    frames = _ac_tissue_replaced(real3_across_blackout)
     tried = []  # why each of the scene's ACs that were aligned and checked was refused
     original = tracker_module.place_checked
 
@@ -121,16 +108,16 @@ def test_tissue_that_is_not_the_ac_any_more_is_not_claimed(across_real3_blackout
     assert len(tried) >= 3 and "ok" not in tried, tried  # the path was taken, and refused
 
 
-def test_the_users_command_claims_it_again_at_once_and_never_claims_other_tissue(across_real3_blackout,
+def test_the_users_command_claims_it_again_at_once_and_never_claims_other_tissue(real3_across_blackout,
                                                                                   tmp_path):
     """Both, through `softtrack track` on the frames as files, with its defaults."""
-    rows = _track_with_the_cli(across_real3_blackout, tmp_path / "same")
+    rows = _track_with_the_cli(real3_across_blackout, tmp_path / "same")
     after = [(FIRST + k, polygon_jaccard(np.asarray(row["polygon"]), truth.polygon))
-             for k, (row, (_, truth)) in enumerate(zip(rows, across_real3_blackout))
+             for k, (row, (_, truth)) in enumerate(zip(rows, real3_across_blackout))
              if FIRST + k > 190 and row["polygon"] is not None]
     assert after and after[0][0] <= 192, f"first claim after the black-out: {after[:1]}"
     assert min(j for _, j in after) >= 0.8, after
-    rows = _track_with_the_cli(_ac_tissue_replaced(across_real3_blackout), tmp_path / "replaced")
+    rows = _track_with_the_cli(_ac_tissue_replaced(real3_across_blackout), tmp_path / "replaced")
     claimed = [FIRST + k for k, row in enumerate(rows) if FIRST + k > 190 and row["polygon"] is not None]
     assert claimed == [], f"other tissue claimed as the AC in frames {claimed}"
 
