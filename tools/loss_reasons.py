@@ -113,6 +113,7 @@ def main(argv=None) -> int:
         tracker.close()
     print(f"mean Jaccard while visible {np.mean(scores):.3f} over {len(scores)} frames")
     print("losses:", dict(reasons) or "none")
+    print(f"outlines redrawn by re-anchoring: {tracker.reanchors}")
     print("claimed again (how, right or below --bad):",
           ", ".join(f"{h} {r} {n}" for (h, r), n in sorted(reclaims.items())) or "never")
     print(f"claimed below J {args.bad} ({len(bad)} frames):",

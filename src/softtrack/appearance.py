@@ -26,6 +26,8 @@ _SIGMA = 2.0
 _STEP = 2
 #: a tile is compared when at least this share of it is inside the AC, in view and uncovered
 _TILE_INSIDE = 0.6
+#: masked_ncc is 0 over fewer pixels than this
+_NCC_MIN_PIXELS = 50
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,9 @@ class Agreement:
     visible: float  #: share of the AC's area inside the current frame
     #: tiles that would be compared if no instrument covered any (inside the AC and in view)
     possible: int = 0
+    #: the normalized cross-correlation of all the pixels compared at once (0 when none): finer
+    #: than the score, which only counts tiles above ncc_min
+    ncc: float = 0.0
 
     @property
     def compared(self) -> float:
@@ -83,7 +88,7 @@ def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int,
     a = cv2.GaussianBlur(patch.gray[y0:y1, x0:x1], (0, 0), _SIGMA).astype(np.float32)
     b = cv2.GaussianBlur(back, (0, 0), _SIGMA).astype(np.float32)
     matched, tiles = matched_tiles(a, b, seen.astype(np.uint8), block, ncc_min)
-    return Agreement(matched / tiles if tiles else 0.0, tiles, visible, possible)
+    return Agreement(matched / tiles if tiles else 0.0, tiles, visible, possible, masked_ncc(a, b, seen))
 
 
 def tiles_of(mask: np.ndarray, block: int):
@@ -106,12 +111,40 @@ def count_tiles(mask: np.ndarray, block: int) -> int:
 
 def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):
     """(tiles where ``a`` and ``b`` correlate at ``ncc_min`` or better, tiles compared) over the
-    tiles of :func:`tiles_of`."""
-    tried = matched = 0
-    for y, x, m in tiles_of(mask, block):
-        tried += 1
-        matched += masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
-    return matched, tried
+    tiles of :func:`tiles_of`, each correlated as :func:`masked_ncc` does.
+
+    All tiles at once: the grid of tiles over the mask's bounding box as one array of
+    ``block`` x ``block`` blocks (zero-padded past the image, where the mask is unset, as a tile
+    cut by the image's edge counts only its pixels inside). A loop over the tiles took 2-4 ms of
+    Python a check, holding the interpreter lock that the tracking thread waits for while the
+    worker checks a re-find or a re-anchoring."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return 0, 0
+    y0, x0 = int(ys.min()), int(xs.min())
+    ny = (int(ys.max()) - y0) // block + 1
+    nx = (int(xs.max()) - x0) // block + 1
+
+    def blocks(img, dtype):
+        out = np.zeros((ny * block, nx * block), dtype)
+        part = img[y0:y0 + ny * block, x0:x0 + nx * block]
+        out[:part.shape[0], :part.shape[1]] = part
+        return out.reshape(ny, block, nx, block).swapaxes(1, 2).reshape(ny, nx, block * block)
+
+    m = blocks(mask != 0, bool)
+    n = m.sum(axis=2)
+    tile = n >= _TILE_INSIDE * block * block
+    if not tile.any():
+        return 0, 0
+    m, n = m[tile], n[tile]
+    x, y = blocks(a, np.float64)[tile], blocks(b, np.float64)[tile]
+    x = np.where(m, x - (x * m).sum(axis=1, keepdims=True) / n[:, None], 0.0)
+    y = np.where(m, y - (y * m).sum(axis=1, keepdims=True) / n[:, None], 0.0)
+    den = np.sqrt((x * x).sum(axis=1) * (y * y).sum(axis=1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ncc = np.where(den > 1e-9, (x * y).sum(axis=1) / den, 0.0)
+    ncc[n < _NCC_MIN_PIXELS] = 0.0
+    return int((ncc >= ncc_min).sum()), int(tile.sum())
 
 
 def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,
@@ -125,7 +158,7 @@ def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block
 def masked_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     """Zero-mean normalized cross-correlation of ``a`` and ``b`` over ``mask`` (-1..1; 0 if flat)."""
     m = mask > 0
-    if m.sum() < 50:
+    if m.sum() < _NCC_MIN_PIXELS:
         return 0.0
     x, y = a[m].astype(np.float64), b[m].astype(np.float64)
     x -= x.mean()

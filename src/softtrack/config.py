@@ -43,6 +43,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "refind_deformable": False,
     "track_min_blocks": 0.0,
     "refind_align_tight": False,
+    "reanchor_interval": 0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -207,6 +208,32 @@ class TrackerConfig:
     #: (real3 128-129 frames below 0.7); 25 frames: real4 66 and 100.
     fill_empty_radius: float = 0.15
     fill_empty_frames: int = 50
+    #: re-anchoring (softtrack.reanchor; thesis: never): every reanchor_interval frames of a
+    #: track (0 = never), when instruments cover at most reanchor_max_covered of the AC, the
+    #: realtime worker aligns the surgeon's template with the tracked AC. The track's outline is
+    #: redrawn onto the aligned AC (its trackers kept) when at least reanchor_min_score of the
+    #: aligned AC's blocks match the template, it overlaps the tracked AC by at least
+    #: reanchor_min_overlap (Jaccard) and the correlation of all its pixels with the template
+    #: beats the tracked AC's by reanchor_min_gain: the drift that tracking under an instrument
+    #: leaves, or a wrong re-find, is corrected once the instrument has gone. The tracked AC's
+    #: look: the track's own motion on the surgeon's track, else a thin-plate spline of its
+    #: outline. Chosen on the real-texture scenes (tools/loss_reasons.py --fps 25, three runs
+    #: each, 24 Dec 2026; docs/results.md, "Re-anchoring"). Mean J while visible, frames below
+    #: J 0.7 a run, without -> with: tuning real1 0.769-0.780, 4/4/4 -> 0.747-0.766, 6/4/4;
+    #: real2 0.607-0.616 -> 0.620-0.627; held-out real3 0.827-0.835 -> 0.835-0.842 (share of the
+    #: visible frames claimed at J >= 0.8 0.897 -> 0.929), real4 0.663-0.667 -> 0.679-0.683 (none
+    #: below 0.7 on real2-4 either way); simulator exp1-5 (one run) 0.972 / 0.921 / 0.769 /
+    #: 0.861 / 0.912 against 0.972 / 0.932-0.941 / 0.732-0.755 / 0.865 / 0.885-0.891 (two).
+    #: Without the correlation test (both ACs pass the block check at J 0.83 and 0.92) better
+    #: tracked outlines were replaced: real3 4 frames below J 0.7 a run, real1 24 in two runs
+    #: of three. An overlap of 0.5 refused the correction of a wrong scene recovery on real4
+    #: (J 0.48 for 65 frames; a rerun with template re-finds off) at 0.50; 0.3 corrected it to
+    #: J 0.93
+    reanchor_interval: int = 10
+    reanchor_max_covered: float = 0.1
+    reanchor_min_score: float = 0.9
+    reanchor_min_overlap: float = 0.3
+    reanchor_min_gain: float = 0.05
 
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when the AC, warped back by the fitted motion into the frame its track
@@ -545,6 +572,11 @@ class TrackerConfig:
         if not (self.fill_empty_radius >= 0 and self.fill_empty_frames >= 0):
             raise ValueError("need fill_empty_radius >= 0 and fill_empty_frames >= 0, not "
                              f"{self.fill_empty_radius} and {self.fill_empty_frames}")
+        if not (self.reanchor_interval >= 0 and 0 <= self.reanchor_max_covered <= 1
+                and 0 <= self.reanchor_min_score <= 1 and 0 <= self.reanchor_min_overlap <= 1
+                and -1 <= self.reanchor_min_gain <= 2):
+            raise ValueError("need reanchor_interval >= 0, reanchor_max_covered, reanchor_min_score and "
+                             "reanchor_min_overlap in [0, 1], reanchor_min_gain in [-1, 2]")
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):
             raise ValueError("need occlusion_prior_radius >= 0 and occlusion_prior_grid >= 2, not "
                              f"{self.occlusion_prior_radius} and {self.occlusion_prior_grid}")

@@ -326,6 +326,9 @@ class Aligned:
     polygon: np.ndarray  #: the AC in the frame (processed px)
     score: float  #: share of its blocks that look as in the patch: the reliability index
     aligned: int  #: the patch corners the motion was fitted to
+    #: the normalized cross-correlation of all its pixels compared with the patch
+    #: (softtrack.appearance.Agreement.ncc)
+    ncc: float = 0.0
 
 
 @dataclass
@@ -429,7 +432,7 @@ def align_from(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, frame
     why = too_little_seen(found, config)
     if why:
         return None, why
-    return Aligned(moved, found.score, int(motion.inliers.sum())), "ok"
+    return Aligned(moved, found.score, int(motion.inliers.sum()), found.ncc), "ok"
 
 
 def too_little_seen(found: appearance.Agreement, config: TrackerConfig) -> str:
@@ -467,7 +470,7 @@ def place_checked(patch: Optional[Patch], polygon: np.ndarray, h: np.ndarray, fr
     rigid = appearance.agreement(patch, patch.to_patch(ref_polygon), motion_model.Motion(h, None), frame.gray,
                                  config.refind_block, config.refind_block_ncc, instruments)
     if not too_little_seen(rigid, config) and rigid.score >= claim:
-        return Aligned(geometry.transform_points(h, ref_polygon), rigid.score, 0), "ok"
+        return Aligned(geometry.transform_points(h, ref_polygon), rigid.score, 0, rigid.ncc), "ok"
     aligned, why = align_from(patch, ref_polygon, h, frame, config, instruments)
     if aligned is None:
         return None, why

@@ -1,11 +1,12 @@
-"""The realtime mode's background worker: re-initialization and template extraction.
+"""The realtime mode's background worker: re-initialization, template extraction, re-anchoring.
 
 The tracker's thread hands work over in "latest wins" slots (a stale request is replaced, never
 queued) and picks the results up itself: only it mutates the model buffer. A re-initialization
 finds the AC in the frame it was given (softtrack.reinit), then catches it up through the frames
 the tracker logged meanwhile (Lucas-Kanade, in strides when far behind), so that the tracker can
 adopt it in its current frame. A newer request or a cancel (the AC was found otherwise, a cut)
-makes a running one's result stale: it is dropped.
+makes a running one's result stale: it is dropped. A re-anchoring (softtrack.reanchor) aligns the
+surgeon's template with a tracked frame's AC; the tracker adopts it only in the same track.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from softtrack.instruments import instrument_mask, instrument_masks, off_instrum
 from softtrack.model_buffer import Template, make_template
 from softtrack.preprocess import Processed, feature_image
 from softtrack.priority import lower_current_thread
+from softtrack.reanchor import reanchor
 from softtrack.reinit import ReinitOutcome, reinitialize
 from softtrack.track import lk_params, start_track
 
@@ -88,6 +90,8 @@ class ReinitWorker:
         self._cv = threading.Condition()
         self._reinit_job = None
         self._template_job = None
+        self._reanchor_job = None
+        self._reanchor_done = None
         self._reinit_running = False
         self._reinit_done = None
         self._generation = 0  # results of an older generation are stale
@@ -120,6 +124,21 @@ class ReinitWorker:
         with self._cv:
             self._template_job = (frame, p, polygon, live, hops)
             self._cv.notify()
+
+    def submit_reanchor(self, frame, p, template, polygon, motion, lineage, instruments, from_template_frame):
+        """Re-anchoring of the AC ``polygon`` of tracked frame ``p`` (track ``lineage``, moved there
+        by ``motion``, from ``template``'s frame when ``from_template_frame``) to ``template``;
+        ``instruments``: the frame's covering mask (or None)."""
+        with self._cv:
+            self._reanchor_job = (frame, p, template, polygon, motion, lineage, instruments, from_template_frame)
+            self._cv.notify()
+
+    def take_reanchor(self):
+        """(frame, lineage, softtrack.reanchor.Reanchored or None, why) of the last re-anchoring
+        done since the last call, or None."""
+        with self._cv:
+            done, self._reanchor_done = self._reanchor_done, None
+            return done
 
     def log_frame(self, frame, gray):
         with self._cv:
@@ -158,19 +177,28 @@ class ReinitWorker:
         lk = lk_params(cfg)[0]  # the tracker's forward pass
         while True:
             with self._cv:
-                while not self._stopped and self._reinit_job is None and self._template_job is None:
+                while not self._stopped and self._reinit_job is None and self._template_job is None \
+                        and self._reanchor_job is None:
                     self._cv.wait()
                 if self._stopped:
                     return
                 if self._reinit_job is not None:
                     job, kind = self._reinit_job, "reinit"
                     self._reinit_job = None
-                else:
+                elif self._template_job is not None:
                     job, kind = self._template_job, "template"
                     self._template_job = None
+                else:
+                    job, kind = self._reanchor_job, "reanchor"
+                    self._reanchor_job = None
             try:
                 if kind == "reinit":
                     self._do_reinit(job, detector, lk)
+                elif kind == "reanchor":
+                    frame, p, template, polygon, motion, lineage, instruments, exact = job
+                    found, why = reanchor(template, polygon, motion, p, cfg, instruments, exact)
+                    with self._cv:
+                        self._reanchor_done = (frame, lineage, found, why)
                 else:
                     frame, p, polygon, live, hops = job
                     t = template_from_frame(detector, p, polygon, frame, cfg, hops)
@@ -182,6 +210,9 @@ class ReinitWorker:
                     with self._cv:
                         self._reinit_done = (ReinitOutcome(None, 0.0, f"error: {exc!r}"), None, None, None)
                         self._reinit_running = self._reinit_job is not None
+                elif kind == "reanchor":
+                    with self._cv:
+                        self._reanchor_done = (job[0], job[5], None, f"error: {exc!r}")
 
     def _catch_up(self, track, frame_at, gray_at, generation, lk):
         """Follows ``track``'s points from logged frame ``frame_at`` (image ``gray_at``) to the

@@ -72,6 +72,9 @@ class Track:
     #: where the last fitted motion put them (the reference places at the track's start)
     anchors_ref: Optional[np.ndarray] = None
     anchors: Optional[np.ndarray] = None
+    #: the motion fitted in the last step (reference frame -> current frame; None before one):
+    #: what re-anchoring maps a corrected outline back with (softtrack.reanchor)
+    motion: Optional[motion_model.Motion] = None
 
 
 def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max_trackers: int,
@@ -377,7 +380,7 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     if not looks_as_found(tr, motion, p, covering, config):
         return None, f"the AC no longer looks as where it was found ({tr.appearance.score:.2f} of its blocks)"
     live = len(tr.points)
-    tr.polygon, tr.h = polygon, motion.h
+    tr.polygon, tr.h, tr.motion = polygon, motion.h, motion
     if tr.anchors_ref is not None and len(tr.anchors_ref):
         tr.anchors = motion.apply(tr.anchors_ref).astype(np.float32)  # the prior's next "last"
     if len(tr.hidden_ref):

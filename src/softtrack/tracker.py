@@ -12,7 +12,10 @@ every change between them are in :meth:`Tracker._transition` (the table ``TRANSI
 - ``init``: the surgeon's AC, on the frame it was drawn on.
 - ``tracking``: the AC is moved into each frame by the step both modes share (softtrack.track:
   Lucas-Kanade of the trackers -> motion fit -> polygon -> checks). A failed step (too few live
-  trackers, trackers piled on one side, an implausible or folding motion) loses the AC.
+  trackers, trackers piled on one side, an implausible or folding motion) loses the AC. In
+  realtime the worker also aligns the surgeon's template with the tracked AC every few frames,
+  and the track's outline is redrawn where it aligned when that looks more as the drawn tissue
+  (softtrack.reanchor): the drift tracking under an instrument leaves is corrected.
 - ``reinit`` (re-finding): no AC is claimed; the model buffer's templates look for it
   (softtrack.reinit). ``thesis`` re-initializes synchronously in ``update`` (each failed frame
   waits for it, as in the thesis). ``realtime`` hands it to a background worker
@@ -142,15 +145,19 @@ class Tracker:
         self._worker: Optional[ReinitWorker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
-        #: (frame, its instrument masks) of the last two frames asked for (_instruments)
+        #: (frame, its instrument masks) of the last three frames asked for (_instruments)
         self._instrument_masks: Deque[Tuple[Processed, Tuple[np.ndarray, np.ndarray]]] = \
-            collections.deque(maxlen=2)
+            collections.deque(maxlen=3)
         #: the drawn AC's size (sqrt of its area, processed px): caps the instrument margins
         self._ac_size: Optional[float] = None
         #: recent frames of healthy tracking (gray, H reference->frame, track lineage): the
         #: appearance the scene-motion check compares with, from before an occluder reached the AC
         self._healthy: Deque[Tuple[np.ndarray, np.ndarray, int]] = collections.deque(maxlen=25)
         self.scene_recoveries = 0  #: re-claims by scene motion (realtime), counted in reinit_count
+        #: tracked ACs whose outline was redrawn where the surgeon's template aligned (realtime;
+        #: softtrack.reanchor), and (frame, why) of the last re-anchoring done, adopted or not
+        self.reanchors = 0
+        self.last_reanchor: Optional[Tuple[int, str]] = None
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: why the last tracking step failed (softtrack.track.advance's reason; for logs and tests)
         self.last_failure: str = ""
@@ -365,10 +372,12 @@ class Tracker:
         w = self._ensure_worker()
         for template, live in w.take_templates():
             self.buffer.offer_tracking(template, live)
+        self._adopt_reanchor(w.take_reanchor())
         lost = self._lost(self._track)
         if self._step(p):
             self._transition("tracked")
             self._maybe_offer_template(p, synchronous=False)
+            self._maybe_reanchor(p)
             track = self._track
             if track.h is not None and len(track.points) >= self.config.buffer_features_live * track.n_started:
                 self._healthy.append((p.gray, track.h, track.lineage))
@@ -409,6 +418,40 @@ class Tracker:
             self._submit_reinit(p)
         self._prev = p
         return self._result(t0, claim=False)
+
+    def _maybe_reanchor(self, p: Processed) -> None:
+        """Every reanchor_interval frames of a track, when the instruments cover at most
+        reanchor_max_covered of the AC, hands the worker a re-anchoring of this frame's AC to the
+        surgeon's template (softtrack.reanchor)."""
+        cfg, tr, worker = self.config, self._track, self._worker
+        if cfg.reanchor_interval <= 0 or worker is None or tr.motion is None or tr.frames % cfg.reanchor_interval:
+            return
+        surgeon = self.buffer.surgeon
+        if surgeon is None or surgeon.patch is None:
+            return
+        covering = self._instruments(p, covering=True)
+        if covering is not None and covered_fraction(covering, tr.polygon) > cfg.reanchor_max_covered:
+            return
+        # a track 0 re-finds from the drawing is the surgeon's own: its motion is from the drawing's frame
+        worker.submit_reanchor(self._frame, p, surgeon, tr.polygon.copy(), tr.motion, tr.lineage, covering,
+                               tr.hops == 0)
+
+    def _adopt_reanchor(self, done) -> None:
+        """Redraws the tracked AC's reference outline as the worker's re-anchoring found it
+        (``done``: ReinitWorker.take_reanchor's), when it was made in a frame of this same track
+        and has about the size the surgeon drew; the step of this frame then moves it."""
+        if done is None:
+            return
+        frame, lineage, found, why = done
+        tr = self._track
+        if found is not None and tr is not None and tr.lineage == lineage and not self._size_consistent(found.polygon):
+            why = self._size_refusal(found.polygon)
+        elif found is not None and (tr is None or tr.lineage != lineage):
+            why = "its track has ended"
+        elif found is not None:
+            self._track = dataclasses.replace(tr, ref_polygon=found.ref_polygon)
+            self.reanchors += 1
+        self.last_reanchor = (frame, why)
 
     def _found(self, p: Processed, t0: float) -> TrackResult:
         """Back to tracking on this frame after a re-initialization or a scene recovery."""
@@ -505,6 +548,11 @@ class Tracker:
         when instrument_masking is off."""
         if not self.config.instrument_masking:
             return None
+        # three frames, not two: a tracking step asks for this frame, then for the previous one.
+        # With two, one miss on the previous frame (a re-find's AC is adopted with a Processed of
+        # its own, _refinding_realtime) queued it after this frame, and from then on every step
+        # evicted its previous frame and made its masks again: 1.3 ms at 640x360, on a third of
+        # softtrack bench's frames
         for frame, masks in self._instrument_masks:
             if frame is p:
                 return masks[0 if covering else 1]

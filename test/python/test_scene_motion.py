@@ -101,3 +101,26 @@ def test_the_scene_window_follows_the_view_and_a_jump_after_a_black_out():
     pred = scene.update(view(16 + 24, 8 + 12))
     assert pred is not None and pred.accepted
     np.testing.assert_allclose(pred.polygon, polygon - [40, 20], atol=0.5)
+
+
+def test_all_tiles_at_once_give_the_verdicts_of_one_tile_at_a_time():
+    """appearance.matched_tiles correlates every tile in one array operation; the verdicts are
+    those of masked_ncc on each tile of tiles_of (the loop it replaced), for tiles cut by the
+    image's edge, masks with holes, every block size the checks use."""
+    from softtrack.appearance import masked_ncc, matched_tiles, tiles_of
+
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        h, w = rng.integers(20, 120, 2)
+        a = cv2.GaussianBlur((rng.random((h, w)) * 255).astype(np.float32), (0, 0), 2)
+        b = cv2.GaussianBlur((a * rng.uniform(-1, 1) + rng.normal(0, rng.uniform(1, 200), (h, w))).astype(np.float32),
+                             (0, 0), 2)
+        mask = np.zeros((h, w), np.uint8)
+        cv2.circle(mask, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(3, 80)), 255, -1)
+        if rng.random() < 0.3:
+            mask[rng.random((h, w)) < 0.2] = 0
+        block, ncc_min = int(rng.choice([8, 12, 16])), float(rng.uniform(0.2, 0.9))
+        tiles = list(tiles_of(mask, block))
+        one_at_a_time = sum(masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
+                            for y, x, m in tiles)
+        assert matched_tiles(a, b, mask, block, ncc_min) == (one_at_a_time, len(tiles))

@@ -623,3 +623,28 @@ def test_a_tracking_failure_says_why(panning_sequence):
     assert r.phase == REINIT and r.polygon is None
     assert tr.last_failure in ("too few trackers", "no motion fits the trackers", "implausible warp",
                                "the AC folds", "trackers piled on one side"), tr.last_failure
+
+
+def test_instrument_masks_are_made_once_a_frame_after_a_refind_is_adopted(panning_sequence, monkeypatch):
+    """A re-find's AC is adopted with a Processed frame of its own as the previous frame
+    (Tracker._refinding_realtime); the tracking steps after it still make each frame's instrument
+    masks once. With a cache of two frames, that one miss made every later step make its
+    previous frame's masks again (twice the cost, 1.3 ms a frame at 640x360)."""
+    import softtrack.tracker as tracker_module
+    from softtrack.preprocess import Processed
+
+    made = []
+    real = tracker_module.instrument_masks
+    monkeypatch.setattr(tracker_module, "instrument_masks", lambda *a, **k: made.append(1) or real(*a, **k))
+    seq = panning_sequence
+    tr = Tracker(TrackerConfig.preset("realtime"))
+    tr.init(seq.frames[0], seq.polygon)
+    for f in seq.frames[1:5]:
+        assert tr.update(f).phase == TRACKING
+    tr._prev = Processed(color=tr._prev.color, gray=tr._prev.gray)  # as an adoption leaves it
+    made.clear()
+    steps = seq.frames[5:25]
+    results = [tr.update(f) for f in steps]
+    tr.close()
+    assert all(r.phase == TRACKING for r in results)
+    assert len(made) <= len(steps) + 1, f"{len(made)} instrument masks made in {len(steps)} frames"

@@ -1,0 +1,214 @@
+"""Re-anchoring (softtrack.reanchor): a tracked AC that has drifted is redrawn where the surgeon's
+template aligns with it, and never where the tissue is not.
+
+The frames are the real da Vinci frame of test_reinit_deformed under its known non-rigid warp; the
+tracker-level tests use the real in-vivo panning sequence of conftest with the real worker thread.
+"""
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from softtrack import geometry
+from softtrack.config import TrackerConfig
+from softtrack.evaluation.metrics import jaccard
+from softtrack.features import detect, make_detector
+from softtrack.model_buffer import make_template
+from softtrack.motion_model import Motion
+from softtrack.preprocess import feature_image, preprocess
+from softtrack.reanchor import outline_homography, reanchor, resample_outline
+from softtrack.tracker import TRACKING, Tracker
+from softtrack import motion_model
+from test_reinit_deformed import (PAN, POLYGON, best_homography, displacement, other_tissue_frames, render,
+                                  source_frame, true_polygon)
+
+CFG = TrackerConfig()
+SIZE = (640, 512)
+
+
+@pytest.fixture(scope="module")
+def template():
+    p0 = preprocess(render(source_frame(), 0.0, np.random.default_rng(1)), CFG)
+    poly = POLYGON * CFG.scale
+    features = detect(make_detector(CFG), feature_image(p0, CFG), geometry.polygon_mask(poly, p0.gray.shape))
+    return make_template(features, poly, 0, "surgeon", CFG, gray=p0.gray)
+
+
+def scaled(h, s):
+    k = np.diag([s, s, 1.0])
+    return k @ h @ np.linalg.inv(k)
+
+
+def drifted_motion(strength, drift_px):
+    """A track's motion from the drawing's frame to the deformed one that has drifted: the best
+    homography of the truth, then a shift of ``drift_px`` input px (processed px as the tracker
+    holds them)."""
+    h, _ = cv2.findHomography(true_polygon(0.0), true_polygon(strength), 0)
+    shift = np.array([[1.0, 0.0, drift_px[0]], [0.0, 1.0, drift_px[1]], [0.0, 0.0, 1.0]])
+    return Motion(scaled(shift @ h, CFG.scale), None)
+
+
+def test_a_drifted_ac_is_redrawn_on_the_tissue(template):
+    """The tracked AC 14 px off on deformed tissue (J about 0.75) comes back above 0.9, past the
+    best homography, and the new reference outline is what the track's motion takes there."""
+    frame = preprocess(render(source_frame(), 1.0, np.random.default_rng(2)), CFG)
+    motion = drifted_motion(1.0, (10.0, -10.0))
+    tracked = motion.move_polygon(template.polygon)
+    truth = true_polygon(1.0)
+    before = jaccard(tracked / CFG.scale, truth, SIZE)
+    found, why = reanchor(template, tracked, motion, frame, CFG, from_template_frame=True)
+    assert found is not None, why
+    after = jaccard(found.polygon / CFG.scale, truth, SIZE)
+    bound = jaccard(*best_homography(1.0), SIZE)
+    assert before < 0.8, f"the drifted AC is at {before:.3f}: no drift to correct"
+    assert after >= 0.9 and after > bound, f"redrawn at {after:.3f} (drifted {before:.3f}, best homography {bound:.3f})"
+    assert found.score >= CFG.reanchor_min_score
+    assert np.abs(motion.move_polygon(found.ref_polygon) - found.polygon).max() < 0.5
+
+
+def forward(x, strength):
+    """The exact forward map of test_reinit_deformed's warp (input px), at any points."""
+    z = np.asarray(x, np.float64).copy()
+    for _ in range(200):
+        z = x + displacement(z, strength)
+    return z + np.array(PAN) * strength
+
+
+def test_an_ac_tracked_right_is_left_as_it_is(template):
+    """The surgeon's track following the tissue as it is (a deformable motion fitted to the exact
+    warp): the alignment looks no more as the template than the tracked AC does, and the outline
+    is not redrawn (an alignment is less exact than good tracking)."""
+    frame = preprocess(render(source_frame(), 1.0, np.random.default_rng(2)), CFG)
+    lo, hi = POLYGON.min(axis=0), POLYGON.max(axis=0)
+    grid = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 10), np.linspace(lo[1], hi[1], 10)), -1).reshape(-1, 2)
+    motion = motion_model.fit(grid * CFG.scale, forward(grid, 1.0) * CFG.scale, CFG)
+    assert motion.deformable
+    tracked = motion.move_polygon(template.polygon)
+    assert jaccard(tracked / CFG.scale, true_polygon(1.0), SIZE) >= 0.97
+    found, why = reanchor(template, tracked, motion, frame, CFG, from_template_frame=True)
+    assert found is None and why.startswith("looks no more as the template"), why
+
+
+def test_no_ac_is_redrawn_where_the_tissue_is_not(template):
+    """The tracked AC placed on other tissue (parts of the frame away from the AC, other footage):
+    the template never aligns there well enough to be redrawn."""
+    centre = template.polygon.mean(axis=0)
+    for k, image in enumerate(other_tissue_frames(source_frame())):
+        frame = preprocess(image, CFG)
+        w, hgt = frame.size
+        h = np.eye(3)
+        h[:2, 2] = np.array([w / 2.0, hgt / 2.0]) - centre
+        motion = Motion(h, None)
+        found, why = reanchor(template, motion.move_polygon(template.polygon), motion, frame, CFG)
+        assert found is None, f"other tissue {k}: redrawn with {found.score:.2f} of the blocks"
+
+
+def test_an_alignment_away_from_the_tracked_ac_is_no_correction_of_it(template):
+    frame = preprocess(render(source_frame(), 1.0, np.random.default_rng(2)), CFG)
+    motion = drifted_motion(1.0, (10.0, -10.0))
+    found, why = reanchor(template, motion.move_polygon(template.polygon), motion, frame,
+                          CFG.replace(reanchor_min_overlap=0.99))
+    assert found is None and why.startswith("overlaps the tracked AC by"), why
+
+
+def test_the_first_guess_takes_the_drawn_outline_onto_the_tracked_one():
+    """The tracked outline has more vertices than drawn (split edges) and may turn the other way;
+    its first vertex is the drawn first vertex moved."""
+    h = np.array([[1.1, 0.05, 12.0], [-0.04, 0.95, -7.0], [0.0, 0.0, 1.0]])
+    target = geometry.transform_points(h, resample_outline(POLYGON, 90))
+    for outline in (target, np.vstack([target[:1], target[:0:-1]])):
+        guess = outline_homography(POLYGON, outline)
+        assert guess is not None
+        err = np.abs(geometry.transform_points(guess, POLYGON) - geometry.transform_points(h, POLYGON)).max()
+        # evenly resampled outlines correspond only as far as the map keeps arc length: a few px,
+        # well inside the alignment's reach (its pyramid's coarsest level covers tens of px)
+        assert err < 8.0, f"the first guess is {err:.1f} px off"
+
+
+def track_with_drift(seq, drift, **overrides):
+    """The realtime tracker on ``seq`` (paced, as frames from a camera), its trackers' reference
+    places shifted by ``drift`` of the AC's size after 5 frames, as drift leaves them (a tracker
+    replenished or uncovered takes its reference place from the motion of its frame, and keeps
+    that motion's error): the motion, and the AC with it, is that far off from then on. The
+    Jaccard of each later frame and the tracker."""
+    tr = Tracker(TrackerConfig.preset("realtime", **overrides))
+    tr.init(seq.frames[0], seq.polygon)
+    scores = []
+    for i, (f, truth) in enumerate(zip(seq.frames[1:], seq.truth[1:]), 1):
+        if i == 5:
+            track = tr._track
+            shift = np.float32(drift * np.sqrt(geometry.polygon_area(track.ref_polygon)))
+            track.ref_points, track.ref_anchor = track.ref_points - shift, track.ref_anchor - shift
+            track.hidden_ref = track.hidden_ref - shift
+        time.sleep(0.02)
+        r = tr.update(f)
+        assert r.phase == TRACKING
+        if i >= 5:
+            scores.append(geometry.polygon_jaccard(r.polygon, truth))
+    tr.close()
+    return scores, tr
+
+
+@pytest.mark.parametrize("drift, worst", [(0.1, 0.85), (0.3, 0.6)])
+def test_the_tracker_redraws_a_drifted_ac_and_keeps_tracking(panning_sequence, drift, worst):
+    """A tenth of the AC's size (the drift real1 keeps after its instrument), and three tenths
+    (a wrong AC marked valid, as real4's scene recovery once claimed at Jaccard 0.55)."""
+    off, _ = track_with_drift(panning_sequence, drift, reanchor_interval=0)
+    on, tr = track_with_drift(panning_sequence, drift)
+    assert max(off[-10:]) < worst, "the shifted outline is no drift: nothing to correct"
+    assert tr.reanchors >= 1, tr.last_reanchor
+    assert min(on[-10:]) >= 0.9, f"last frames at Jaccard {min(on[-10:]):.3f} after {tr.reanchors} re-anchorings"
+
+
+#: real4 (held out) up to its blackout: the instrument covers the AC from frame 38 to 113
+REAL4_FRAMES = 178
+
+
+@pytest.fixture(scope="module")
+def real4_until_the_blackout():
+    from softtrack.sim import realwarp
+
+    scene = realwarp.make_scene("real4")
+    rng = np.random.default_rng(scene.definition.base_seed * 7919 + scene.seed)  # as `softtrack simulate`
+    return np.round(scene.drawn, 3), [scene.render(i, rng) for i in range(REAL4_FRAMES)]
+
+
+def track_real4(scene, **overrides):
+    """The realtime tracker on ``frames`` at 25 fps, with template re-finds off (no template
+    matches enough, no deformed re-find), so that the AC lost under the instrument is claimed
+    again by the scene's motion; each frame's Jaccard (None: nothing claimed)."""
+    from softtrack.frames import wait_until_due
+
+    tr = Tracker(TrackerConfig.preset("realtime", min_reinit_inliers=100000, refind_deformable=False,
+                                      **overrides))
+    drawn, frames = scene
+    scores, start = [], time.perf_counter()
+    for i, (image, truth) in enumerate(frames):
+        wait_until_due(start, i, 25.0)
+        r = tr.init(image, drawn) if i == 0 else tr.update(image)
+        scores.append(None if r.polygon is None else geometry.polygon_jaccard(r.polygon, truth.polygon))
+    tr.close()
+    return scores, tr
+
+
+def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):
+    """real4's AC is lost under the instrument (frame 57) and claimed again by the scene's motion
+    as the instrument leaves (about frame 116, J 0.71). Tracked on as claimed, it drifts below
+    J 0.7 (measured: frames 151-175); redrawn on the surgeon's template it stays on the tissue
+    (measured: J 0.92-0.96 from frame 130)."""
+    off, _ = track_real4(real4_until_the_blackout, reanchor_interval=0)
+    on, tr = track_real4(real4_until_the_blackout)
+    late = slice(140, REAL4_FRAMES)
+    assert all(j is not None for j in off[late] + on[late]), "not claimed again by the scene"
+    assert min(off[late]) < 0.7, f"without re-anchoring the AC stays at J >= {min(off[late]):.3f}: nothing to correct"
+    assert min(on[late]) >= 0.85, f"J {min(on[late]):.3f} after {tr.reanchors} re-anchorings ({tr.last_reanchor})"
+
+
+def test_reanchoring_is_realtime_only_and_checked():
+    assert TrackerConfig.preset("thesis").reanchor_interval == 0
+    for bad in ({"reanchor_interval": -1}, {"reanchor_min_score": 1.5}, {"reanchor_max_covered": -0.1},
+                {"reanchor_min_overlap": 2.0}):
+        with pytest.raises(ValueError, match="reanchor"):
+            TrackerConfig(**bad)
