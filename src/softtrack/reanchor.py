@@ -7,8 +7,9 @@ instrument has gone the AC keeps the drift (on real1 the fully visible AC stayed
 the tissue as drawn. So, every few frames of tracking, when the AC is (almost) uncovered, its
 appearance patch is aligned with the current frame from where tracking says the AC is
 (softtrack.reinit.align_from: Lucas-Kanade of the patch's corners, a deformable fit, the block
-check), and when the alignment looks as the template and overlaps the tracked AC, the track's
-reference outline becomes the one that the track's own motion takes onto the aligned AC. The
+check), and when the aligned AC looks as the template, overlaps the tracked AC and looks more as
+the template than the tracked AC does, the track's reference outline becomes the one that the
+track's own motion takes onto the aligned AC. The
 trackers and the motion stay as they were: only the outline they carry is corrected, and the
 next frames move the corrected one.
 
@@ -33,6 +34,7 @@ from softtrack.reinit import align_from
 
 #: points on each outline for the first guess's correspondence
 _OUTLINE_SAMPLES = 64
+
 
 @dataclass
 class Reanchored:
