@@ -91,60 +91,62 @@ def agreement(patch, ref_poly: np.ndarray, motion, gray: np.ndarray, block: int,
     return Agreement(matched / tiles if tiles else 0.0, tiles, visible, possible, masked_ncc(a, b, seen))
 
 
-def tiles_of(mask: np.ndarray, block: int):
-    """The ``block`` x ``block`` tiles over ``mask``'s bounding box that are at least
-    _TILE_INSIDE inside it, as (y, x, the mask's part) with (y, x) their top-left corner."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return
-    for y in range(ys.min(), ys.max() + 1, block):
-        for x in range(xs.min(), xs.max() + 1, block):
-            m = mask[y:y + block, x:x + block]
-            if np.count_nonzero(m) >= _TILE_INSIDE * block * block:
-                yield y, x, m
+class _TileGrid:
+    """The ``block`` x ``block`` tiles over ``mask``'s bounding box (from its top-left set pixel,
+    zero-padded past the image, where the mask is unset: a tile cut by the image's edge counts only
+    its pixels inside) and which of them are at least _TILE_INSIDE inside the mask: the tiles the
+    checks compare. One array of blocks, not a loop over the tiles: the loop took 2-4 ms of Python
+    a check, holding the interpreter lock that the tracking thread waits for while the worker
+    checks a re-find or a re-anchoring."""
+
+    def __init__(self, mask: np.ndarray, block: int):
+        self.block = block
+        ys, xs = np.nonzero(mask)
+        if len(xs) == 0:
+            self.tile = np.zeros((0, 0), bool)
+            return
+        self.y0, self.x0 = int(ys.min()), int(xs.min())
+        self.ny = (int(ys.max()) - self.y0) // block + 1
+        self.nx = (int(xs.max()) - self.x0) // block + 1
+        self.m = self.blocks(mask != 0, bool)
+        self.n = self.m.sum(axis=2)
+        self.tile = self.n >= _TILE_INSIDE * block * block
+
+    def blocks(self, img: np.ndarray, dtype) -> np.ndarray:
+        """(ny, nx, block * block): ``img``'s pixels tile by tile."""
+        b, ny, nx = self.block, self.ny, self.nx
+        out = np.zeros((ny * b, nx * b), dtype)
+        part = img[self.y0:self.y0 + ny * b, self.x0:self.x0 + nx * b]
+        out[:part.shape[0], :part.shape[1]] = part
+        return out.reshape(ny, b, nx, b).swapaxes(1, 2).reshape(ny, nx, b * b)
+
+    @property
+    def count(self) -> int:
+        return int(self.tile.sum())
 
 
 def count_tiles(mask: np.ndarray, block: int) -> int:
     """How many tiles :func:`matched_tiles` would compare over ``mask``."""
-    return sum(1 for _ in tiles_of(mask, block))
+    return _TileGrid(mask, block).count
 
 
 def matched_tiles(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int, ncc_min: float):
     """(tiles where ``a`` and ``b`` correlate at ``ncc_min`` or better, tiles compared) over the
-    tiles of :func:`tiles_of`, each correlated as :func:`masked_ncc` does.
-
-    All tiles at once: the grid of tiles over the mask's bounding box as one array of
-    ``block`` x ``block`` blocks (zero-padded past the image, where the mask is unset, as a tile
-    cut by the image's edge counts only its pixels inside). A loop over the tiles took 2-4 ms of
-    Python a check, holding the interpreter lock that the tracking thread waits for while the
-    worker checks a re-find or a re-anchoring."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    tiles of ``mask`` (:class:`_TileGrid`), each correlated as :func:`masked_ncc` does, all at
+    once."""
+    grid = _TileGrid(mask, block)
+    if not grid.count:
         return 0, 0
-    y0, x0 = int(ys.min()), int(xs.min())
-    ny = (int(ys.max()) - y0) // block + 1
-    nx = (int(xs.max()) - x0) // block + 1
-
-    def blocks(img, dtype):
-        out = np.zeros((ny * block, nx * block), dtype)
-        part = img[y0:y0 + ny * block, x0:x0 + nx * block]
-        out[:part.shape[0], :part.shape[1]] = part
-        return out.reshape(ny, block, nx, block).swapaxes(1, 2).reshape(ny, nx, block * block)
-
-    m = blocks(mask != 0, bool)
-    n = m.sum(axis=2)
-    tile = n >= _TILE_INSIDE * block * block
-    if not tile.any():
-        return 0, 0
-    m, n = m[tile], n[tile]
-    x, y = blocks(a, np.float64)[tile], blocks(b, np.float64)[tile]
+    tile = grid.tile
+    m, n = grid.m[tile], grid.n[tile]
+    x, y = grid.blocks(a, np.float64)[tile], grid.blocks(b, np.float64)[tile]
     x = np.where(m, x - (x * m).sum(axis=1, keepdims=True) / n[:, None], 0.0)
     y = np.where(m, y - (y * m).sum(axis=1, keepdims=True) / n[:, None], 0.0)
     den = np.sqrt((x * x).sum(axis=1) * (y * y).sum(axis=1))
     with np.errstate(divide="ignore", invalid="ignore"):
         ncc = np.where(den > 1e-9, (x * y).sum(axis=1) / den, 0.0)
     ncc[n < _NCC_MIN_PIXELS] = 0.0
-    return int((ncc >= ncc_min).sum()), int(tile.sum())
+    return int((ncc >= ncc_min).sum()), grid.count
 
 
 def matched_block_fraction(a: np.ndarray, b: np.ndarray, mask: np.ndarray, block: int,

@@ -9,9 +9,8 @@ appearance patch is aligned with the current frame from where tracking says the 
 (softtrack.reinit.align_from: Lucas-Kanade of the patch's corners, a deformable fit, the block
 check), and when the aligned AC looks as the template, overlaps the tracked AC and looks more as
 the template than the tracked AC does, the track's reference outline becomes the one that the
-track's own motion takes onto the aligned AC. The
-trackers and the motion stay as they were: only the outline they carry is corrected, and the
-next frames move the corrected one.
+track's own motion takes onto the aligned AC. The trackers and the motion stay as they were: only
+the outline they carry is corrected, and the next frames move the corrected one.
 
 :func:`reanchor` is a pure function; the realtime worker runs it (softtrack.reinit_worker) and
 the tracker adopts its result in a later frame of the same track (softtrack.tracker). Not in the
@@ -42,7 +41,6 @@ class Reanchored:
     ref_polygon: np.ndarray  #: the track's new reference outline (its reference frame's px)
     polygon: np.ndarray  #: the aligned AC, in the frame it was aligned in (processed px)
     score: float  #: share of its blocks that look as in the template
-    overlap: float  #: Jaccard of the aligned AC and the tracked one
 
 
 def resample_outline(polygon: np.ndarray, n: int = _OUTLINE_SAMPLES) -> np.ndarray:
@@ -73,13 +71,6 @@ def outline_correspondence(source: np.ndarray, target: np.ndarray
     if h is None or not np.all(np.isfinite(h)):
         return None
     return a, b, h
-
-
-def outline_homography(source: np.ndarray, target: np.ndarray) -> Optional[np.ndarray]:
-    """The least-squares homography taking outline ``source`` onto outline ``target``
-    (:func:`outline_correspondence`); None when none fits."""
-    found = outline_correspondence(source, target)
-    return None if found is None else found[2]
 
 
 def reanchor(template: Template, polygon: np.ndarray, motion, frame: Processed, config: TrackerConfig,
@@ -126,4 +117,4 @@ def reanchor(template: Template, polygon: np.ndarray, motion, frame: Processed, 
         return None, "the track's motion has no inverse"
     if not np.all(np.isfinite(ref)):
         return None, "the track's motion has no inverse"
-    return Reanchored(ref, aligned.polygon, aligned.score, overlap), "ok"
+    return Reanchored(ref, aligned.polygon, aligned.score), "ok"

@@ -444,13 +444,14 @@ class Tracker:
             return
         frame, lineage, found, why = done
         tr = self._track
-        if found is not None and tr is not None and tr.lineage == lineage and not self._size_consistent(found.polygon):
-            why = self._size_refusal(found.polygon)
-        elif found is not None and (tr is None or tr.lineage != lineage):
-            why = "its track has ended"
-        elif found is not None:
-            self._track = dataclasses.replace(tr, ref_polygon=found.ref_polygon)
-            self.reanchors += 1
+        if found is not None:
+            if tr is None or tr.lineage != lineage:
+                why = "its track has ended"
+            elif not self._size_consistent(found.polygon):
+                why = self._size_refusal(found.polygon)
+            else:
+                self._track = dataclasses.replace(tr, ref_polygon=found.ref_polygon)
+                self.reanchors += 1
         self.last_reanchor = (frame, why)
 
     def _found(self, p: Processed, t0: float) -> TrackResult:

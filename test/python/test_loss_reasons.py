@@ -49,8 +49,8 @@ def test_says_how_the_ac_was_claimed_again_after_a_blackout(real3_across_blackou
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     again = [line.split() for line in lines if "claimed again by the scene, reliability" in line]
-    assert again and again[0][-2:] == ["hops", "1"], again  # one re-find from the drawing
     assert again, out.stdout
+    assert again[0][-2:] == ["hops", "1"], again  # one re-find from the drawing
     frame, _, _, phase, jaccard = again[0][:5]
     assert 191 - 160 <= int(frame) <= 192 - 160 and phase == "tracking" and float(jaccard) >= 0.8, again
     summary = next(line for line in lines if line.startswith("claimed again (how"))

@@ -2,25 +2,27 @@
 template aligns with it, and never where the tissue is not.
 
 The frames are the real da Vinci frame of test_reinit_deformed under its known non-rigid warp; the
-tracker-level tests use the real in-vivo panning sequence of conftest with the real worker thread.
+tracker-level tests use the real in-vivo panning sequence of conftest with the real worker thread,
+and the real-texture scene real4 through `softtrack track`.
 """
 
+import json
 import time
 
 import cv2
 import numpy as np
 import pytest
 
-from softtrack import geometry
+from softtrack import geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.evaluation.metrics import jaccard
 from softtrack.features import detect, make_detector
 from softtrack.model_buffer import make_template
 from softtrack.motion_model import Motion
 from softtrack.preprocess import feature_image, preprocess
-from softtrack.reanchor import outline_homography, reanchor, resample_outline
+from softtrack.reanchor import outline_correspondence, reanchor, resample_outline
 from softtrack.tracker import TRACKING, Tracker
-from softtrack import motion_model
+from conftest import run_cli
 from test_reinit_deformed import (PAN, POLYGON, best_homography, displacement, other_tissue_frames, render,
                                   source_frame, true_polygon)
 
@@ -119,8 +121,9 @@ def test_the_first_guess_takes_the_drawn_outline_onto_the_tracked_one():
     h = np.array([[1.1, 0.05, 12.0], [-0.04, 0.95, -7.0], [0.0, 0.0, 1.0]])
     target = geometry.transform_points(h, resample_outline(POLYGON, 90))
     for outline in (target, np.vstack([target[:1], target[:0:-1]])):
-        guess = outline_homography(POLYGON, outline)
-        assert guess is not None
+        found = outline_correspondence(POLYGON, outline)
+        assert found is not None
+        guess = found[2]
         err = np.abs(geometry.transform_points(guess, POLYGON) - geometry.transform_points(h, POLYGON)).max()
         # evenly resampled outlines correspond only as far as the map keeps arc length: a few px,
         # well inside the alignment's reach (its pyramid's coarsest level covers tens of px)
@@ -167,30 +170,40 @@ REAL4_FRAMES = 178
 
 
 @pytest.fixture(scope="module")
-def real4_until_the_blackout():
+def real4_until_the_blackout(tmp_path_factory):
+    """real4's frames 0-177 as a folder of PNGs (as `softtrack simulate real4` renders them), the
+    drawn polygon as POLY.json, and each frame's truth."""
     from softtrack.sim import realwarp
 
     scene = realwarp.make_scene("real4")
     rng = np.random.default_rng(scene.definition.base_seed * 7919 + scene.seed)  # as `softtrack simulate`
-    return np.round(scene.drawn, 3), [scene.render(i, rng) for i in range(REAL4_FRAMES)]
+    folder = tmp_path_factory.mktemp("real4")
+    (folder / "frames").mkdir()
+    truths = []
+    for i in range(REAL4_FRAMES):
+        image, truth = scene.render(i, rng)
+        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        truths.append(truth)
+    (folder / "poly.json").write_text(json.dumps({"polygon": np.round(scene.drawn, 3).tolist()}))
+    return folder, truths
 
 
-def track_real4(scene, **overrides):
-    """The realtime tracker on ``frames`` at 25 fps, with template re-finds off (no template
-    matches enough, no deformed re-find), so that the AC lost under the instrument is claimed
-    again by the scene's motion; each frame's Jaccard (None: nothing claimed)."""
-    from softtrack.frames import wait_until_due
-
-    tr = Tracker(TrackerConfig.preset("realtime", min_reinit_inliers=100000, refind_deformable=False,
-                                      **overrides))
-    drawn, frames = scene
-    scores, start = [], time.perf_counter()
-    for i, (image, truth) in enumerate(frames):
-        wait_until_due(start, i, 25.0)
-        r = tr.init(image, drawn) if i == 0 else tr.update(image)
-        scores.append(None if r.polygon is None else geometry.polygon_jaccard(r.polygon, truth.polygon))
-    tr.close()
-    return scores, tr
+def track_real4(scene, *params):
+    """`softtrack track` on the folder as a user runs it (realtime, fed at 25 fps), with template
+    re-finds off (``--param``: no template matches enough, no deformed re-find), so that the AC
+    lost under the instrument is claimed again by the scene's motion; each frame's Jaccard (None:
+    nothing claimed)."""
+    folder, truths = scene
+    out = folder / f"out{len(params)}.jsonl"
+    args = ["--param", "min_reinit_inliers=100000", "--param", "refind_deformable=false"]
+    for p in params:
+        args += ["--param", p]
+    proc = run_cli("track", folder / "frames", "--polygon", folder / "poly.json", "--output", out, "--quiet", *args)
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == len(truths)
+    return [None if row["polygon"] is None else geometry.polygon_jaccard(np.asarray(row["polygon"]), t.polygon)
+            for row, t in zip(rows, truths)]
 
 
 def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):
@@ -198,12 +211,12 @@ def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_
     as the instrument leaves (about frame 116, J 0.71). Tracked on as claimed, it drifts below
     J 0.7 (measured: frames 151-175); redrawn on the surgeon's template it stays on the tissue
     (measured: J 0.92-0.96 from frame 130)."""
-    off, _ = track_real4(real4_until_the_blackout, reanchor_interval=0)
-    on, tr = track_real4(real4_until_the_blackout)
+    off = track_real4(real4_until_the_blackout, "reanchor_interval=0")
+    on = track_real4(real4_until_the_blackout)
     late = slice(140, REAL4_FRAMES)
     assert all(j is not None for j in off[late] + on[late]), "not claimed again by the scene"
     assert min(off[late]) < 0.7, f"without re-anchoring the AC stays at J >= {min(off[late]):.3f}: nothing to correct"
-    assert min(on[late]) >= 0.85, f"J {min(on[late]):.3f} after {tr.reanchors} re-anchorings ({tr.last_reanchor})"
+    assert min(on[late]) >= 0.85, f"J {min(on[late]):.3f} with re-anchoring"
 
 
 def test_reanchoring_is_realtime_only_and_checked():

@@ -104,10 +104,18 @@ def test_the_scene_window_follows_the_view_and_a_jump_after_a_black_out():
 
 
 def test_all_tiles_at_once_give_the_verdicts_of_one_tile_at_a_time():
-    """appearance.matched_tiles correlates every tile in one array operation; the verdicts are
-    those of masked_ncc on each tile of tiles_of (the loop it replaced), for tiles cut by the
-    image's edge, masks with holes, every block size the checks use."""
-    from softtrack.appearance import masked_ncc, matched_tiles, tiles_of
+    """appearance.matched_tiles (and count_tiles) take every tile in one array operation; the
+    verdicts and counts are those of masked_ncc on each tile of the loop they replaced, for tiles
+    cut by the image's edge, masks with holes, every block size the checks use."""
+    from softtrack.appearance import count_tiles, masked_ncc, matched_tiles
+
+    def tiles_of(mask, block):  # the loop: each tile over the mask's bounding box, 0.6 inside it
+        ys, xs = np.nonzero(mask)
+        for y in range(ys.min(), ys.max() + 1, block):
+            for x in range(xs.min(), xs.max() + 1, block):
+                m = mask[y:y + block, x:x + block]
+                if np.count_nonzero(m) >= 0.6 * block * block:
+                    yield y, x, m
 
     rng = np.random.default_rng(0)
     for _ in range(400):
@@ -124,3 +132,4 @@ def test_all_tiles_at_once_give_the_verdicts_of_one_tile_at_a_time():
         one_at_a_time = sum(masked_ncc(a[y:y + block, x:x + block], b[y:y + block, x:x + block], m) >= ncc_min
                             for y, x, m in tiles)
         assert matched_tiles(a, b, mask, block, ncc_min) == (one_at_a_time, len(tiles))
+        assert count_tiles(mask, block) == len(tiles)
