@@ -9,8 +9,8 @@ A :class:`Track` is the AC between two (re-)initializations: its trackers in the
     -> enough trackers left?
     -> fit the motion (softtrack.motion_model) and move the polygon; where an instrument hides
        the AC and no tracker is left, the AC keeps the shape it had (the occlusion prior)
-    -> checks: a plausible warp, no fold, trackers not piled on one side (and, with
-       track_min_blocks, that the AC still looks as in the frame its track started in)
+    -> checks: a plausible warp, no fold, the AC still in view, trackers not piled on one side
+       (and, with track_min_blocks, that the AC still looks as in the frame its track started in)
     -> bring back the trackers no instrument covers any more; replenish a thinned set, and early in
        a track give trackers to the tissue of the AC that has none
 
@@ -31,7 +31,7 @@ import numpy as np
 from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
-from softtrack.instruments import covered_trackers, on_mask, tissue_mask
+from softtrack.instruments import covered_trackers, grow, on_mask, tissue_mask
 from softtrack.model_buffer import Patch, crop_patch
 from softtrack.preprocess import Processed
 
@@ -91,6 +91,38 @@ def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max
     return Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(), n_started=len(pts),
                  ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=reliability, hops=hops,
                  ref_patch=patch)
+
+
+def surround_points(p: Processed, polygon: np.ndarray, config: TrackerConfig,
+                    instruments: Optional[np.ndarray], n: int) -> np.ndarray:
+    """Up to ``n`` corners on the tissue around ``polygon``: an annulus ``surround_width`` of its
+    size wide, off ``instruments``."""
+    if n <= 0:
+        return np.zeros((0, 2), np.float32)
+    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
+    width = config.surround_width * np.sqrt(max(geometry.polygon_area(poly), 1.0))
+    h, w = p.gray.shape
+    # the ring's box only: a distance transform of the whole frame, or a dilation by a disc as wide
+    # as the ring, cost 2-100 ms on a large AC
+    x0, y0 = np.maximum(np.floor(poly.min(axis=0) - width - 1), 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(poly.max(axis=0) + width + 2), (w, h)).astype(int)
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((0, 2), np.float32)
+    inside = geometry.polygon_mask(poly - (x0, y0), (y1 - y0, x1 - x0))
+    distance = cv2.distanceTransform(cv2.bitwise_not(inside), cv2.DIST_L2, 3)
+    ring = np.zeros((h, w), np.uint8)
+    ring[y0:y1, x0:x1] = (distance > 0) & (distance <= width)
+    ring = (ring * 255) & tissue_mask(p.color, config, instruments)
+    if instruments is not None and config.instrument_masking:
+        # support, not the AC itself: the ring keeps twice the seeding margin from the instruments
+        # (its outer part reaches where the loosely drawn masks of davinci_stereo/tools still
+        # hold instrument and the colour rule has missed it)
+        margin = config.instrument_margin * float(np.hypot(w, h))
+        m = int(np.ceil(margin)) + 1  # instruments just outside the ring's box reach into it too
+        gx0, gy0, gx1, gy1 = max(x0 - m, 0), max(y0 - m, 0), min(x1 + m, w), min(y1 + m, h)
+        near = grow(instruments[gy0:gy1, gx0:gx1], margin)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
+        ring[y0:y1, x0:x1] &= cv2.bitwise_not(near)
+    return corner_points(p.gray, ring, n)
 
 
 def corner_points(gray: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
@@ -248,6 +280,21 @@ def fit_and_move(tr: Track, config: TrackerConfig,
     return motion, polygon
 
 
+def left_the_view(polygon: np.ndarray, size: Tuple[int, int], min_in_view: float) -> bool:
+    """Whether less than ``min_in_view`` of ``polygon``'s area lies inside a ``size`` = (w, h)
+    frame."""
+    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
+    w, hgt = size
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    if lo[0] >= 0 and lo[1] >= 0 and hi[0] <= w - 1 and hi[1] <= hgt - 1:
+        return False  # wholly inside: the common case, no raster needed
+    area = geometry.polygon_area(poly)
+    if area <= 0:
+        return True
+    inside = cv2.countNonZero(geometry.polygon_mask(poly, (hgt, w)))
+    return inside < min_in_view * area
+
+
 def piled_up(tr: Track, motion, polygon: np.ndarray, size: Tuple[int, int], config: TrackerConfig) -> bool:
     """Trackers piled on one side: their mean has left where the started trackers' mean went."""
     w, hgt = size
@@ -374,6 +421,8 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     motion, polygon = fit_and_move(tr, config, hidden_anchors(tr, before, tr.points, covering, config))
     if motion is None:
         return None, polygon
+    if left_the_view(polygon, p.size, config.min_in_view):
+        return None, "the AC has left the view"
     if piled_up(tr, motion, polygon, p.size, config):
         return None, "trackers piled on one side"
     tr.frames += 1

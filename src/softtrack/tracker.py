@@ -50,7 +50,7 @@ from softtrack.preprocess import Processed, feature_image, preprocess
 from softtrack.reinit import ReinitOutcome, place_checked, reinitialize
 from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
-from softtrack.track import Track, advance, corner_points, lk_params, start_track
+from softtrack.track import Track, advance, corner_points, lk_params, start_track, surround_points
 from softtrack.visibility import Visibility, judge_visibility
 
 
@@ -588,7 +588,11 @@ class Tracker:
     def _start_track(self, points: np.ndarray, polygon: np.ndarray, reliability: float,
                      hops: int = 0, p: Optional[Processed] = None) -> None:
         """A new track of ``points`` around ``polygon``, its reference frame ``p`` (the current one)."""
-        self._track = start_track(points, polygon, reliability, self.config.max_trackers, hops,
+        points = np.asarray(points, np.float32).reshape(-1, 2)[:self.config.max_trackers]
+        if p is not None and self.config.surround_width > 0:  # the tissue around it moves with it
+            points = np.vstack([points, surround_points(p, polygon, self.config, self._instruments(p),
+                                                        self.config.surround_trackers)])
+        self._track = start_track(points, polygon, reliability, len(points), hops,
                                   None if p is None else p.gray, self.config.lk_window,
                                   None if p is None else self._instruments(p, covering=True))
         self._last_area = geometry.polygon_area(polygon)

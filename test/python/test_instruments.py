@@ -156,7 +156,9 @@ def test_a_small_ac_beside_a_real_instrument_keeps_more_trackers_with_the_margin
     polygon = np.array([[420, 400], [520, 400], [520, 500], [420, 500]], float)
     counts = {}
     for cap in (0.0, 0.2):
-        tracker = Tracker(TrackerConfig(instrument_ac_margin=cap))
+        # the AC's own trackers: the ring around it (surround_width) reaches the drawn mask's loose
+        # tip above the AC, whose eroded band still holds tissue (a* 21-24, as the tissue's)
+        tracker = Tracker(TrackerConfig(instrument_ac_margin=cap, surround_width=0.0))
         try:
             tracker.init(color, polygon)
             counts[cap] = len(tracker.tracker_points)

@@ -38,11 +38,13 @@ def test_deformable_model_follows_real_tissue_where_a_homography_cannot(warped_s
     bound = tool.best_homography_bound(scene)
     assert bound < 0.96, f"the warp is hardly non-rigid (best-homography bound {bound:.3f})"
     # the models compared on the same trackers: filling tissue without trackers (fill_empty,
-    # tested on its own) lifts the homography too, from 0.878 to 0.904 here (tps: 0.974 either way)
-    deformable = TrackerConfig(fill_empty_radius=0.0)
+    # tested on its own) lifts the homography too, from 0.878 to 0.904 here (tps: 0.974 either way),
+    # and so do the trackers around the AC (surround_width: 0.905)
+    own = dict(fill_empty_radius=0.0, surround_width=0.0)
+    deformable = TrackerConfig(**own)
     assert TrackerConfig().motion_model in motion_model.DEFORMABLE_MODELS
     j_def, claimed_def, _ = tool.track(scene, deformable)
-    j_hom, claimed_hom, _ = tool.track(scene, TrackerConfig(motion_model="homography", fill_empty_radius=0.0))
+    j_hom, claimed_hom, _ = tool.track(scene, TrackerConfig(motion_model="homography", **own))
     assert claimed_def == 1.0 and claimed_hom == 1.0
     assert j_def >= 0.9, f"deformable mean Jaccard {j_def:.3f}"
     assert j_hom < 0.9, f"homography mean Jaccard {j_hom:.3f}: the scene does not tell them apart"

@@ -190,12 +190,15 @@ def real4_until_the_blackout(tmp_path_factory):
 
 def track_real4(scene, *params):
     """`softtrack track` on the folder as a user runs it (realtime, fed at 25 fps), with template
-    re-finds off (``--param``: no template matches enough, no deformed re-find), so that the AC
-    lost under the instrument is claimed again by the scene's motion; each frame's Jaccard (None:
+    re-finds off (``--param``: no template matches enough, no deformed re-find) and the AC's
+    own trackers alone, so that the AC lost under the instrument is claimed again by the scene's
+    motion; each frame's Jaccard (None:
     nothing claimed)."""
     folder, truths = scene
     out = folder / f"out{len(params)}.jsonl"
-    args = ["--param", "min_reinit_inliers=100000", "--param", "refind_deformable=false"]
+    args = ["--param", "min_reinit_inliers=100000", "--param", "refind_deformable=false",
+            # and without the trackers around the AC, which keep it under the instrument
+            "--param", "surround_width=0", "--param", "min_visible_fraction=0.35"]
     for p in params:
         args += ["--param", p]
     proc = run_cli("track", folder / "frames", "--polygon", folder / "poly.json", "--output", out, "--quiet", *args)
