@@ -59,3 +59,43 @@ def run_cli(*args, cwd=None):
     """`python -m softtrack ARGS` with the venv's python, as a user would run it."""
     return subprocess.run([sys.executable, "-m", "softtrack", *map(str, args)], cwd=cwd,
                           capture_output=True, text=True, timeout=600)
+
+
+def write_scene(name, n_frames, folder):
+    """The first ``n_frames`` of the real-texture scene ``name`` as `softtrack simulate` renders
+    them, written to ``folder``/frames as PNGs with the drawn polygon as ``folder``/poly.json;
+    returns (folder, each frame's truth)."""
+    import json
+
+    import cv2
+
+    from softtrack.sim import realwarp
+
+    scene = realwarp.make_scene(name)
+    rng = np.random.default_rng(scene.definition.base_seed * 7919 + scene.seed)  # as `softtrack simulate`
+    (folder / "frames").mkdir()
+    truths = []
+    for i in range(n_frames):
+        image, truth = scene.render(i, rng)
+        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        truths.append(truth)
+    (folder / "poly.json").write_text(json.dumps({"polygon": np.round(scene.drawn, 3).tolist()}))
+    return folder, truths
+
+
+def track_scene(scene, *params):
+    """`softtrack track` on a folder of write_scene as a user runs it (realtime, fed at 25 fps),
+    with ``--param`` ``params``; each frame's Jaccard against the truth (None: nothing claimed)."""
+    import json
+
+    from softtrack.geometry import polygon_jaccard
+
+    folder, truths = scene
+    out = folder / f"out{abs(hash(params))}.jsonl"
+    args = [a for p in params for a in ("--param", p)]
+    proc = run_cli("track", folder / "frames", "--polygon", folder / "poly.json", "--output", out, "--quiet", *args)
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == len(truths)
+    return [None if row["polygon"] is None else polygon_jaccard(np.asarray(row["polygon"]), t.polygon)
+            for row, t in zip(rows, truths)]

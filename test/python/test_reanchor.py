@@ -6,7 +6,6 @@ tracker-level tests use the real in-vivo panning sequence of conftest with the r
 and the real-texture scene real4 through `softtrack track`.
 """
 
-import json
 import time
 
 import cv2
@@ -22,7 +21,7 @@ from softtrack.motion_model import Motion
 from softtrack.preprocess import feature_image, preprocess
 from softtrack.reanchor import outline_correspondence, reanchor, resample_outline
 from softtrack.tracker import TRACKING, Tracker
-from conftest import run_cli
+from conftest import track_scene, write_scene
 from test_reinit_deformed import (PAN, POLYGON, best_homography, displacement, other_tissue_frames, render,
                                   source_frame, true_polygon)
 
@@ -171,42 +170,17 @@ REAL4_FRAMES = 178
 
 @pytest.fixture(scope="module")
 def real4_until_the_blackout(tmp_path_factory):
-    """real4's frames 0-177 as a folder of PNGs (as `softtrack simulate real4` renders them), the
-    drawn polygon as POLY.json, and each frame's truth."""
-    from softtrack.sim import realwarp
-
-    scene = realwarp.make_scene("real4")
-    rng = np.random.default_rng(scene.definition.base_seed * 7919 + scene.seed)  # as `softtrack simulate`
-    folder = tmp_path_factory.mktemp("real4")
-    (folder / "frames").mkdir()
-    truths = []
-    for i in range(REAL4_FRAMES):
-        image, truth = scene.render(i, rng)
-        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        truths.append(truth)
-    (folder / "poly.json").write_text(json.dumps({"polygon": np.round(scene.drawn, 3).tolist()}))
-    return folder, truths
+    """real4's frames 0-177 as `softtrack simulate real4` renders them (conftest.write_scene)."""
+    return write_scene("real4", REAL4_FRAMES, tmp_path_factory.mktemp("real4"))
 
 
 def track_real4(scene, *params):
-    """`softtrack track` on the folder as a user runs it (realtime, fed at 25 fps), with template
-    re-finds off (``--param``: no template matches enough, no deformed re-find) and the AC's
-    own trackers alone, so that the AC lost under the instrument is claimed again by the scene's
-    motion; each frame's Jaccard (None:
-    nothing claimed)."""
-    folder, truths = scene
-    out = folder / f"out{len(params)}.jsonl"
-    args = ["--param", "min_reinit_inliers=100000", "--param", "refind_deformable=false",
-            # and without the trackers around the AC, which keep it under the instrument
-            "--param", "surround_width=0", "--param", "min_visible_fraction=0.35"]
-    for p in params:
-        args += ["--param", p]
-    proc = run_cli("track", folder / "frames", "--polygon", folder / "poly.json", "--output", out, "--quiet", *args)
-    assert proc.returncode == 0, proc.stderr
-    rows = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(rows) == len(truths)
-    return [None if row["polygon"] is None else geometry.polygon_jaccard(np.asarray(row["polygon"]), t.polygon)
-            for row, t in zip(rows, truths)]
+    """`softtrack track` on the scene with template re-finds off (no template matches enough, no
+    deformed re-find) and the AC's own trackers alone (no ring around it, which keeps it under the
+    instrument), so that the AC lost under the instrument is claimed again by the scene's motion;
+    each frame's Jaccard (None: nothing claimed)."""
+    return track_scene(scene, "min_reinit_inliers=100000", "refind_deformable=false", "surround_width=0",
+                       "min_visible_fraction=0.35", *params)
 
 
 def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):

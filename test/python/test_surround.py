@@ -7,8 +7,6 @@ runs it, the AC stays claimed, and right, under the irrigator that covers 30-61 
 frames, where without the ring it is lost there; and it is not claimed once it has left the view.
 """
 
-import json
-
 import cv2
 import numpy as np
 import pytest
@@ -19,45 +17,17 @@ from softtrack.instruments import instrument_masks, on_mask
 from softtrack.preprocess import preprocess
 from softtrack.synthetic import data_dir
 from softtrack.track import surround_points
-from conftest import run_cli
+from conftest import track_scene, write_scene
 
 CFG = TrackerConfig()
 
 
 @pytest.fixture(scope="module")
 def real2_under_the_instrument(tmp_path_factory):
-    """real2's frames 0-239 as a folder of PNGs (as `softtrack simulate real2` renders them), the
-    drawn polygon as poly.json, and each frame's truth. The irrigator covers the AC from frame 37
-    to 111, the blackout is 178-190, and the AC leaves the view over frames 228-232."""
-    from softtrack.sim import realwarp
-
-    scene = realwarp.make_scene("real2")
-    rng = np.random.default_rng(scene.definition.base_seed * 7919 + scene.seed)  # as `softtrack simulate`
-    folder = tmp_path_factory.mktemp("real2")
-    (folder / "frames").mkdir()
-    truths = []
-    for i in range(240):
-        image, truth = scene.render(i, rng)
-        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        truths.append(truth)
-    (folder / "poly.json").write_text(json.dumps({"polygon": np.round(scene.drawn, 3).tolist()}))
-    return folder, truths
-
-
-def track(scene, *params):
-    """`softtrack track` on the folder (realtime, fed at 25 fps); each frame's Jaccard against the
-    truth (None: nothing claimed)."""
-    folder, truths = scene
-    out = folder / f"out{len(params)}.jsonl"
-    args = []
-    for p in params:
-        args += ["--param", p]
-    proc = run_cli("track", folder / "frames", "--polygon", folder / "poly.json", "--output", out, "--quiet", *args)
-    assert proc.returncode == 0, proc.stderr
-    rows = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(rows) == len(truths)
-    return [None if row["polygon"] is None else geometry.polygon_jaccard(np.asarray(row["polygon"]), t.polygon)
-            for row, t in zip(rows, truths)]
+    """real2's frames 0-239 as `softtrack simulate real2` renders them (conftest.write_scene). The
+    irrigator covers the AC from frame 37 to 111, the blackout is 178-190, and the AC leaves the
+    view over frames 228-232."""
+    return write_scene("real2", 240, tmp_path_factory.mktemp("real2"))
 
 
 def test_the_ac_stays_claimed_and_right_under_the_instrument(real2_under_the_instrument):
@@ -68,8 +38,8 @@ def test_the_ac_stays_claimed_and_right_under_the_instrument(real2_under_the_ins
     _, truths = real2_under_the_instrument
     covered = [i for i, t in enumerate(truths) if 0.2 <= t.instrument_fraction < 0.5 and not t.blackout]
     assert len(covered) >= 40, "the scene no longer puts the instrument over the AC"
-    without = track(real2_under_the_instrument, "surround_width=0", "min_visible_fraction=0.35")
-    with_ring = track(real2_under_the_instrument)
+    without = track_scene(real2_under_the_instrument, "surround_width=0", "min_visible_fraction=0.35")
+    with_ring = track_scene(real2_under_the_instrument)
     claimed = lambda js: sum(js[i] is not None for i in covered) / len(covered)
     assert claimed(without) < 0.5, f"without the ring the AC is claimed on {claimed(without):.0%}: nothing to show"
     assert claimed(with_ring) >= 0.9, f"claimed on {claimed(with_ring):.0%} of the covered frames"
