@@ -31,7 +31,7 @@ import numpy as np
 from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
-from softtrack.instruments import covered_trackers, grow, on_mask, tissue_mask
+from softtrack.instruments import covered_trackers, grow, instrument_mask, on_mask, tissue_mask
 from softtrack.model_buffer import Patch, crop_patch
 from softtrack.preprocess import Processed
 
@@ -96,9 +96,11 @@ def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max
 def surround_points(p: Processed, polygon: np.ndarray, config: TrackerConfig,
                     instruments: Optional[np.ndarray], n: int) -> np.ndarray:
     """Up to ``n`` corners on the tissue around ``polygon``: an annulus ``surround_width`` of its
-    size wide, off ``instruments``."""
+    size wide, at least twice ``instrument_margin`` from the instruments (``instruments``: this
+    frame's wide mask, made here when None; none with instrument masking off)."""
+    empty = np.zeros((0, 2), np.float32)
     if n <= 0:
-        return np.zeros((0, 2), np.float32)
+        return empty
     poly = np.asarray(polygon, np.float64).reshape(-1, 2)
     width = config.surround_width * np.sqrt(max(geometry.polygon_area(poly), 1.0))
     h, w = p.gray.shape
@@ -107,13 +109,12 @@ def surround_points(p: Processed, polygon: np.ndarray, config: TrackerConfig,
     x0, y0 = np.maximum(np.floor(poly.min(axis=0) - width - 1), 0).astype(int)
     x1, y1 = np.minimum(np.ceil(poly.max(axis=0) + width + 2), (w, h)).astype(int)
     if x1 <= x0 or y1 <= y0:
-        return np.zeros((0, 2), np.float32)
+        return empty
     inside = geometry.polygon_mask(poly - (x0, y0), (y1 - y0, x1 - x0))
-    distance = cv2.distanceTransform(cv2.bitwise_not(inside), cv2.DIST_L2, 3)
-    ring = np.zeros((h, w), np.uint8)
-    ring[y0:y1, x0:x1] = (distance > 0) & (distance <= width)
-    ring = (ring * 255) & tissue_mask(p.color, config, instruments)
-    if instruments is not None and config.instrument_masking:
+    ring_box = cv2.bitwise_and(grow(inside, width), cv2.bitwise_not(inside))
+    if config.instrument_masking:
+        if instruments is None:
+            instruments = instrument_mask(p.color, config)
         # support, not the AC itself: the ring keeps twice the seeding margin from the instruments
         # (its outer part reaches where the loosely drawn masks of davinci_stereo/tools still
         # hold instrument and the colour rule has missed it)
@@ -121,7 +122,9 @@ def surround_points(p: Processed, polygon: np.ndarray, config: TrackerConfig,
         m = int(np.ceil(margin)) + 1  # instruments just outside the ring's box reach into it too
         gx0, gy0, gx1, gy1 = max(x0 - m, 0), max(y0 - m, 0), min(x1 + m, w), min(y1 + m, h)
         near = grow(instruments[gy0:gy1, gx0:gx1], margin)[y0 - gy0:y1 - gy0, x0 - gx0:x1 - gx0]
-        ring[y0:y1, x0:x1] &= cv2.bitwise_not(near)
+        ring_box = cv2.bitwise_and(ring_box, cv2.bitwise_not(near))
+    ring = np.zeros((h, w), np.uint8)
+    ring[y0:y1, x0:x1] = ring_box
     return corner_points(p.gray, ring, n)
 
 

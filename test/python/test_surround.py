@@ -13,7 +13,7 @@ import pytest
 
 from softtrack import geometry
 from softtrack.config import TrackerConfig
-from softtrack.instruments import instrument_masks, on_mask
+from softtrack.instruments import grow, instrument_masks, on_mask
 from softtrack.preprocess import preprocess
 from softtrack.synthetic import data_dir
 from softtrack.track import surround_points
@@ -55,8 +55,8 @@ def test_the_ac_stays_claimed_and_right_under_the_instrument(real2_under_the_ins
 
 def test_the_ring_is_around_the_ac_and_off_the_instruments():
     """On a real da Vinci frame with the irrigator (davinci_stereo/tools 0005), an AC beside the
-    instrument: every corner lies outside the AC, within the ring, and off the instrument mask
-    no tracker may start on."""
+    instrument: every corner lies outside the AC, within the ring, and twice the seeding margin
+    from the instrument mask no tracker may start on."""
     image = cv2.imread(str(data_dir() / "davinci_stereo" / "tools" / "left" / "0005.jpg"))
     assert image is not None
     p = preprocess(image, CFG)
@@ -72,6 +72,9 @@ def test_the_ring_is_around_the_ac_and_off_the_instruments():
     # the ring comes from a 3x3 distance transform: its Euclidean distance is a few % off
     assert np.all(-distance <= 1.05 * width + 1.5), "a corner beyond the ring"
     assert not on_mask(wide, points).any(), "a corner on the instrument"
+    # and twice the seeding margin from it: the wide mask grown by instrument_margin once more
+    clearance = grow(wide, CFG.instrument_margin * float(np.hypot(*p.gray.shape)))
+    assert not on_mask(clearance, points).any(), "a corner within the ring's clearance"
     unmasked = surround_points(p, polygon, TrackerConfig(instrument_masking=False), None, 80)
     assert on_mask(wide, unmasked).any(), "the ring does not reach the instrument: the test shows nothing"
 
