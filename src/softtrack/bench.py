@@ -5,8 +5,10 @@ short black-out every ``--every`` frames and a jump of the view after it, so eac
 re-initialization.  Frames are fed at ``--fps`` like a camera would (the realtime mode's worker
 runs while frames keep arriving).  Printed: per-frame time (median, p99, max) for tracking frames,
 for frames during re-initialization and for all frames; the duration of re-initializations; the
-machine, and how fast its host is right now (``host_reference_ms``).  A benchmark, not a test: it
-asserts nothing.
+machine, and how fast its host is right now (``host_reference_ms``).  ``--param KEY=VALUE`` sets
+a tracker parameter in every mode, as `softtrack track --param` does: one build timed with and
+without a part (``--param surround_width=0``), back to back on the same host.  A benchmark, not a
+test: it asserts nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ def register(sub) -> None:
     p.add_argument("--modes", default="realtime,templates,thesis",
                    help="realtime, templates (realtime with scene recovery off: every recovery is a "
                         "template re-initialization in the worker), thesis")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a tracker parameter of softtrack.config.TrackerConfig in every mode, "
+                        "as `softtrack track --param` does (repeatable)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     p.set_defaults(func=run)
 
@@ -96,13 +101,20 @@ MODES = {"realtime": ("realtime", {}), "templates": ("realtime", {"scene_recover
          "thesis": ("thesis", {})}
 
 
-def run_mode(frames, polygon, mode: str, fps: float, dark=None) -> dict:
+def mode_config(mode: str, params: Optional[dict] = None):
+    """The TrackerConfig ``bench`` runs ``mode`` with: its preset and MODES' overrides, then
+    ``params`` (``--param``, typed and checked as `softtrack track` takes them; ValueError)."""
     from softtrack.config import TrackerConfig
+
+    preset, overrides = MODES[mode]
+    return TrackerConfig.from_mapping({"mode": preset, **overrides, **(params or {})})
+
+
+def run_mode(frames, polygon, mode: str, fps: float, dark=None, params: Optional[dict] = None) -> dict:
     from softtrack.frames import wait_until_due
     from softtrack.tracker import Tracker
 
-    preset, overrides = MODES[mode]
-    tracker = Tracker(TrackerConfig.preset(preset, **overrides))
+    tracker = Tracker(mode_config(mode, params))
     tracking, reinit, all_ms, claimed = [], [], [], [True]
     tracker.init(frames[0], polygon)
     start = time.perf_counter()
@@ -145,6 +157,7 @@ def run_mode(frames, polygon, mode: str, fps: float, dark=None) -> dict:
 def run(args) -> int:
     from softtrack.cli import UserError
     from softtrack.synthetic import iter_blackout_sequence
+    from softtrack.track_cli import parse_params
 
     try:
         w, h = (int(x) for x in args.size.lower().split("x"))
@@ -154,17 +167,25 @@ def run(args) -> int:
     bad = [m for m in modes if m not in MODES]
     if bad or args.frames < 10 or args.every < 5:
         raise UserError(f"--modes takes {','.join(MODES)}; --frames >= 10; --every >= 5")
+    params = parse_params(args.param)
+    try:  # checked before the sequence is made: a typo is one line at once, not after a minute
+        for mode in modes:
+            mode_config(mode, params)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     seq = iter_blackout_sequence(args.frames, (w, h), every=args.every)
     out = {"machine": machine(), "host_reference_ms": host_reference_ms(),
            "input": f"{args.frames} frames {w}x{h} at {args.fps:g} fps, black-out every {args.every}",
-           "modes": []}
+           "params": params, "modes": []}
     for mode in modes:
-        out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps, seq.blackout))
+        out["modes"].append(run_mode(seq.frames, seq.polygon, mode, args.fps, seq.blackout, params))
     if args.json:
         print(json.dumps(out))
         return 0
     print(host_line(out["host_reference_ms"]))
     print(f"input:   {out['input']}")
+    if params:
+        print("params:  " + " ".join(f"{k}={json.dumps(v)}" for k, v in params.items()))
     print(f"{'mode':9} {'frames':22} {'n':>5} {'median ms':>10} {'p99 ms':>9} {'max ms':>9}")
     for m in out["modes"]:
         for key, label in (("tracking_ms", "tracking"), ("reinit_frame_ms", "during re-init"),

@@ -28,6 +28,7 @@ from typing import Optional
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from softtrack import geometry
 from softtrack.config import MOTION_MODELS  # noqa: F401  (re-exported: config holds the one list)
@@ -173,14 +174,23 @@ def locally_consistent(ref: np.ndarray, residual: np.ndarray, threshold: float,
     if n < 3:
         return np.zeros(n, bool)
     k = min(_NEIGHBOURS, n - 1)
-    pts = ref.astype(np.float64)
-    d2 = geometry.squared_distances(pts, pts)
-    np.fill_diagonal(d2, np.inf)
-    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
-    dist = np.sqrt(np.take_along_axis(d2, nearest, axis=1))
+    nearest, dist = nearest_others(ref, k)
     differ = np.linalg.norm(residual[nearest] - residual[:, None, :], axis=2)
     agree = (differ <= threshold + _MAX_STRAIN * dist).mean(axis=1) >= 0.5
     return agree & (np.linalg.norm(residual, axis=1) <= max_residual)
+
+
+def nearest_others(points: np.ndarray, k: int):
+    """((N, k) indices, (N, k) distances) of each point's ``k`` nearest other points, nearest
+    first. A k-d tree: the full distance matrix and its partial sort cost 1-2 ms of every tracked
+    frame for 230 trackers, the tree a third of that; the same neighbours."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    n = len(pts)
+    dist, idx = cKDTree(pts).query(pts, k + 1)
+    # each point finds itself, first, unless another lies at the same place: then drop the farthest
+    own = idx == np.arange(n)[:, None]
+    own[~own.any(axis=1), -1] = True
+    return idx[~own].reshape(n, k), dist[~own].reshape(n, k)
 
 
 def _mls_field(p: np.ndarray, r: np.ndarray, softening: float):

@@ -31,6 +31,7 @@ into; ``cut()`` says the next frame does not continue the previous one (a time j
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import enum
 import functools
@@ -46,7 +47,7 @@ from softtrack.config import TrackerConfig
 from softtrack.features import detect, make_detector
 from softtrack.instruments import covered_fraction, instrument_masks, tissue_mask
 from softtrack.model_buffer import ModelBuffer, make_template
-from softtrack.preprocess import Processed, feature_image, preprocess
+from softtrack.preprocess import Processed, equalized_gray, feature_image, preprocess, resize
 from softtrack.reinit import ReinitOutcome, place_checked, reinitialize
 from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
@@ -145,9 +146,12 @@ class Tracker:
         self._worker: Optional[ReinitWorker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
-        #: (frame, its instrument masks) of the last three frames asked for (_instruments)
-        self._instrument_masks: Deque[Tuple[Processed, Tuple[np.ndarray, np.ndarray]]] = \
+        #: (frame, the future of its instrument masks) of the last three frames (_instruments)
+        self._instrument_masks: Deque[Tuple[Processed, concurrent.futures.Future]] = \
             collections.deque(maxlen=3)
+        #: the thread that judges a frame's visibility and makes its instrument masks while
+        #: update() makes its gray image (_preprocess)
+        self._frame_thread: Optional[concurrent.futures.ThreadPoolExecutor] = None
         #: the drawn AC's size (sqrt of its area, processed px): caps the instrument margins
         self._ac_size: Optional[float] = None
         #: recent frames of healthy tracking (gray, H reference->frame, track lineage): the
@@ -212,11 +216,11 @@ class Tracker:
         t0 = time.perf_counter()
         check_frame(frame, self._size)
         self._frame += 1
-        p = preprocess(frame, self.config)
-        if self.config.visibility_check:
-            ac = self._track.polygon if self._phase != REINIT and self._track is not None else None
-            self.last_visibility = judge_visibility(p.color, ac, self.config)
-            if not self.last_visibility.usable:
+        ac = self._track.polygon if self._phase != REINIT and self._track is not None else None
+        p, visibility = self._preprocess(frame, ac)
+        if visibility is not None:
+            self.last_visibility = visibility
+            if not visibility.usable:
                 return self._unseen(t0)
         realtime = self.config.mode == "realtime"
         if self._phase == REINIT:
@@ -240,10 +244,13 @@ class Tracker:
         self._transition("cut")
 
     def close(self) -> None:
-        """Stops the background worker (the tracker can be init()-ed again)."""
+        """Stops the background worker and the frame thread (the tracker can be init()-ed again)."""
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
+        pool, self._frame_thread = self._frame_thread, None
+        if pool is not None:
+            pool.shutdown(wait=True)  # the last jobs finish: a later step may still read their masks
 
     def __del__(self):
         try:
@@ -554,12 +561,35 @@ class Tracker:
         # its own, _refinding_realtime) queued it after this frame, and from then on every step
         # evicted its previous frame and made its masks again: 1.3 ms at 640x360, on a third of
         # softtrack bench's frames
-        for frame, masks in self._instrument_masks:
+        for frame, pending in self._instrument_masks:
             if frame is p:
-                return masks[0 if covering else 1]
+                return pending.result()[0 if covering else 1]
         masks = instrument_masks(p.color, self.config, self._ac_size)
-        self._instrument_masks.append((p, masks))
+        done = concurrent.futures.Future()
+        done.set_result(masks)
+        self._instrument_masks.append((p, done))
         return masks[0 if covering else 1]
+
+    def _preprocess(self, frame: np.ndarray, ac: Optional[np.ndarray]) -> Tuple[Processed, Optional[Visibility]]:
+        """(preprocess(frame), the visibility judgement of the frame and ``ac``, None when
+        visibility_check is off). The judgement and the frame's instrument masks (which almost
+        every frame asks for) are made on a second thread meanwhile: they read only the resized
+        colour frame, and OpenCV releases the GIL. The masks are often still being made while LK
+        runs. On the 2-core VM this took 1.1 ms off the 8 that resize, gray image, judgement and masks
+        took a frame at 640x360 (24 Dec 2026, a throwaway timing of 38 bench frames)."""
+        cfg = self.config
+        if not (cfg.instrument_masking or cfg.visibility_check):
+            return preprocess(frame, cfg), None
+        if self._frame_thread is None:
+            self._frame_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softtrack-frame")
+        color = resize(frame, cfg.scale)
+        seen = self._frame_thread.submit(judge_visibility, color, ac, cfg) if cfg.visibility_check else None
+        masks = self._frame_thread.submit(instrument_masks, color, cfg, self._ac_size) \
+            if cfg.instrument_masking else None
+        p = Processed(color=color, gray=equalized_gray(color, cfg))
+        if masks is not None:
+            self._instrument_masks.append((p, masks))
+        return p, None if seen is None else seen.result()
 
     def _occluded_fraction(self, tr: Track) -> Optional[float]:
         """The share of ``tr``'s AC the instruments cover in the current frame (``self._prev`` once

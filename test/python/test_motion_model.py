@@ -151,6 +151,23 @@ def test_is_simple_agrees_with_the_drawn_polygon_check():
         assert motion_model.is_simple(poly) == (not geometry.is_self_intersecting(poly))
 
 
+def test_nearest_others_are_the_brute_force_neighbours_and_never_the_point_itself():
+    """The k-d tree neighbours the local-consistency vote uses are those of the full distance
+    matrix, also where trackers share a place (a replenished tracker on a live one's pixel)."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 300, (230, 2))
+    pts[[10, 11, 12]] = pts[10]  # three at one place
+    pts[40] = pts[41]
+    idx, dist = motion_model.nearest_others(pts, 8)
+    d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
+    np.fill_diagonal(d2, np.inf)
+    brute = np.sqrt(np.sort(d2, axis=1)[:, :8])
+    np.testing.assert_allclose(dist, brute, atol=1e-9)
+    assert not (idx == np.arange(len(pts))[:, None]).any()
+    assert np.all(np.diff(dist, axis=1) >= 0)
+    assert {11, 12} <= set(idx[10][:2]) and idx[40][0] == 41 and dist[40][0] == 0
+
+
 def test_densify_keeps_the_drawn_vertices_and_bounds_their_number():
     poly = np.array([[0, 0], [300, 0], [300, 200], [0, 200]], float)
     dense = motion_model.densify(poly)

@@ -146,6 +146,25 @@ def test_bench_prints_median_and_p99(tmp_path):
     assert modes["thesis"]["reinit_attempts"] >= 1
 
 
+def test_bench_param_sets_a_tracker_parameter_in_every_mode_and_a_bad_one_is_one_line():
+    from softtrack.bench import mode_config
+    cfg = mode_config("templates", {"surround_width": 0, "max_trackers": 90})
+    assert cfg.surround_width == 0 and cfg.max_trackers == 90 and not cfg.scene_recovery
+    assert mode_config("thesis", {"max_trackers": 90}).motion_model == "homography"
+    proc = run_cli("bench", "--frames", 12, "--every", 6, "--size", "320x240", "--fps", 0, "--modes",
+                   "realtime", "--param", "surround_width=0", "--param", "max_trackers=90", "--json")
+    assert proc.returncode == 0, proc.stderr
+    figures = json.loads(proc.stdout)
+    assert figures["params"] == {"surround_width": 0, "max_trackers": 90}
+    assert figures["modes"][0]["all_frames_ms"]["n"] == 11
+    for bad, says in ((["--param", "no_such=1"], "unknown tracker parameter"),
+                      (["--param", "max_trackers"], "KEY=VALUE"),
+                      (["--param", "motion_model=spline"], "motion_model")):
+        proc = run_cli("bench", "--frames", 12, "--every", 6, "--modes", "realtime", *bad)
+        assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1 and proc.stdout == "", proc.stderr
+
+
 def test_host_reference_is_a_positive_time_and_leaves_opencv_threads_alone():
     import cv2
     from softtrack.bench import host_line, host_reference_ms

@@ -249,7 +249,7 @@ def test_a_refused_init_leaves_the_tracker_uninitialized(panning_sequence):
 
 def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
     """warm_up (called by the tracker node before its first frame) goes through init, tracking and
-    a re-initialization on a synthetic clip, then stops its worker.  In a fresh interpreter, so that
+    a re-initialization on a synthetic clip, then stops its worker and its frame thread.  In a fresh interpreter, so that
     what it imported is its doing. scikit-learn is not among it: its import holds the interpreter
     lock for 1-2 s, and in the worker's thread it stalled the tracker's first frames (DBSCAN is
     softtrack.reinit.dbscan)."""
@@ -263,7 +263,7 @@ def test_warm_up_imports_what_the_worker_needs_and_leaves_no_thread():
             "s = warm_up(TrackerConfig(mode='realtime', scale=1.0), (320, 240))\n"
             "t = warm_up(TrackerConfig(mode='thesis'), (320, 240))\n"
             "print(0 < s < 10, 0 < t < 10, 'sklearn.cluster' in sys.modules,\n"
-            "      [th.name for th in threading.enumerate() if th.name == 'softtrack-reinit'])\n")
+            "      [th.name for th in threading.enumerate() if th.name.startswith('softtrack')])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["True", "True", "False", "[]"], out.stdout
