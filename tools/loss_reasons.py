@@ -11,12 +11,14 @@ of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or ther
 on the frame a tracking step failed, its reason (``Tracker.last_failure``); on the frame the AC is
 claimed again after a loss, how ("by the scene": the scene's motion, ``Tracker.scene_recoveries``;
 "by templates": a re-initialization), the reliability index it was claimed with and its re-finds
-from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0), the
-count of each reason, the count of re-claims by how and whether they were right (a re-claim below
-``--bad`` is wrong), and the spans of frames claimed below ``--bad`` Jaccard (wrong ACs marked
-valid) and their count. Frames are fed as fast as they are
-tracked unless ``--fps`` paces them as ``softtrack track`` does (25 for the scenes): the realtime
-mode's background worker races unpaced frames differently, so only paced figures are the CLI's.
+from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0); the
+share of the frames with an instrument over less than half of the AC in which it is claimed (as
+``softtrack suite`` counts it); the count of each reason; the count of re-claims by how and
+whether they were right (a re-claim below ``--bad`` is wrong); the spans of frames claimed below
+``--bad`` Jaccard (wrong ACs marked valid) and their count; and each re-initialization's frame,
+time, outcome, reliability and placement. Frames are fed as fast as they are tracked unless
+``--fps`` paces them as ``softtrack track`` does (25 for the scenes): the realtime mode's
+background worker races unpaced frames differently, so only paced figures are the CLI's.
 A diagnostic: it asserts nothing.
 """
 
@@ -33,6 +35,7 @@ import cv2
 import numpy as np
 
 from softtrack.config import TrackerConfig
+from softtrack.evaluation.realwarp_suite import low_cover_claimed_pct
 from softtrack.frames import wait_until_due
 from softtrack.geometry import polygon_jaccard
 from softtrack.track_cli import UserError, parse_params, read_polygon_file
@@ -76,6 +79,7 @@ def main(argv=None) -> int:
         return 2
     tracker = Tracker(config)
     scores, reasons, bad = [], collections.Counter(), []
+    claims = {}  # frame -> {"polygon": the claimed AC or None}, as softtrack track's JSONL
     reclaims = collections.Counter()  # (how, "right"/"wrong") of each frame the AC was claimed again
     claimed_before = True
     start = time.perf_counter()
@@ -86,6 +90,7 @@ def main(argv=None) -> int:
             scene_before = tracker.scene_recoveries
             refinds_before = sum(o.accepted for o in tracker.reinit_history)
             result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
+            claims[gt.get("frame", i)] = {"polygon": result.polygon}
             jac = None
             if gt["polygon"] and result.polygon is not None:
                 jac = polygon_jaccard(np.asarray(result.polygon), np.array(gt["polygon"]))
@@ -113,11 +118,18 @@ def main(argv=None) -> int:
         tracker.close()
     print(f"mean Jaccard while visible {np.mean(scores):.3f} over {len(scores)} frames")
     print("losses:", dict(reasons) or "none")
+    low_cover = low_cover_claimed_pct(truth, claims)
+    print("AC claimed where an instrument covers under half of it:",
+          "-" if low_cover is None else f"{low_cover:.1f} %")
     print(f"outlines redrawn by re-anchoring: {tracker.reanchors}")
     print("claimed again (how, right or below --bad):",
           ", ".join(f"{h} {r} {n}" for (h, r), n in sorted(reclaims.items())) or "never")
     print(f"claimed below J {args.bad} ({len(bad)} frames):",
           ", ".join(f"{a}-{b}" for a, b in spans(bad)) or "none")
+    print(f"re-initializations ({len(tracker.reinit_history)}; frame computed on, ms, outcome, "
+          "reliability, how placed):")
+    for o in tracker.reinit_history:
+        print(f"  {o.frame} {o.ms:.0f} {o.reason} {o.reliability:.2f} {o.method or '-'}")
     return 0
 
 

@@ -45,6 +45,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "refind_align_tight": False,
     "reanchor_interval": 0,
     "surround_width": 0.0,
+    "track_horizon_distance": 0.0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -173,6 +174,19 @@ class TrackerConfig:
     #: On the real-texture benchmark (softtrack.sim.realwarp, seed 0) tps against homography:
     #: real1 0.769 / 0.725, real2 0.582 / 0.550 (there the instrument and blackout dominate).
     motion_model: str = "tps"
+    #: the tracking step refuses a motion whose homography sends a line within this many AC sizes
+    #: (square root of the reference AC's area) of an AC vertex to infinity: a strongly projective
+    #: warp. 0: refused whenever that line passes between the image origin and the AC (the check
+    #: before 24 Dec 2026, kept by the thesis mode), which depends on where the AC is in the image:
+    #: on real1 the refused warps' lines were 1.9-6.0 AC sizes from the AC's centre, orientation
+    #: kept, area 0.7-1.9x, and each refusal lost the AC for 3-5 frames. Chosen on the real-texture
+    #: tuning scenes (tools/loss_reasons.py --fps 25, seed 0, 300 frames, 24 Dec 2026), 0 -> 1:
+    #: real1 mean J while visible 0.81-0.84 (four runs) -> 0.861 / 0.865 / 0.863, AC claimed where
+    #: the instrument covers under half of it 91-95 % -> 96.7 / 97.2 / 96.7 %; real2 unchanged
+    #: (0.872, 98.3 %, three runs); no frame claimed below J 0.7 in any run. 2 refused warps the
+    #: origin rule followed: real2 0.862-0.866, the simulator's exp2 0.935-0.939 -> 0.920 / 0.922
+    #: (1: 0.938 / 0.939). Held out, two runs: real3 unchanged (0.848), real4 0.848 -> 0.861 / 0.855.
+    track_horizon_distance: float = 1.0
     #: deformable models: a tracker whose residual from the homography exceeds this fraction of
     #: the AC's size (square root of its trackers' hull area) does not vote on the field (tuning
     #: scenes, an earlier version of the outlier filter: 0.15 0.960, 0.25 0.964, 0.4 0.965)
@@ -614,6 +628,8 @@ class TrackerConfig:
                 and -1 <= self.reanchor_min_gain <= 2):
             raise ValueError("need reanchor_interval >= 0, reanchor_max_covered, reanchor_min_score and "
                              "reanchor_min_overlap in [0, 1], reanchor_min_gain in [-1, 2]")
+        if self.track_horizon_distance < 0:
+            raise ValueError(f"track_horizon_distance must be >= 0, not {self.track_horizon_distance}")
         if not (self.surround_width >= 0 and self.surround_trackers >= 0):
             raise ValueError("need surround_width >= 0 and surround_trackers >= 0, not "
                              f"{self.surround_width} and {self.surround_trackers}")

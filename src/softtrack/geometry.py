@@ -196,11 +196,15 @@ def largest_contour(mask: np.ndarray, epsilon: float = 1.0) -> Optional[np.ndarr
 
 
 def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: float,
-                           allow_horizon_in_view: bool = False) -> bool:
+                           allow_horizon_in_view: bool = False,
+                           min_horizon_distance: float = 0.0) -> bool:
     """Rejects homographies that fold, flip or blow up the polygon (RANSAC can return them), and,
     unless ``allow_horizon_in_view``, those whose horizon (the line sent to infinity) passes
     between the image origin and the polygon: so strongly projective a warp is not followed
-    (measured both ways on the real-texture scenes, docs/results.md, 17 Dec 2026)."""
+    (measured both ways on the real-texture scenes, docs/results.md, 17 Dec 2026). With
+    ``allow_horizon_in_view``, the horizon may cross the view but must be at least
+    ``min_horizon_distance`` times the polygon's size (square root of its area) from each of its
+    vertices: that bound does not depend on where the image origin happens to be (24 Dec 2026)."""
     if h is None or not np.all(np.isfinite(h)):
         return False
     denom = h[2, 0] * poly[:, 0] + h[2, 1] * poly[:, 1] + h[2, 2]
@@ -210,6 +214,11 @@ def is_plausible_quad_warp(h: np.ndarray, poly: np.ndarray, max_area_change: flo
     side = np.median(denom) if allow_horizon_in_view else h[2, 2]
     if abs(side) < 1e-12 or np.any(denom / side <= 1e-3):
         return False
+    if allow_horizon_in_view and min_horizon_distance > 0 and (h[2, 0] or h[2, 1]):
+        # |denom| / |(h20, h21)| is a vertex's distance from the horizon
+        nearest = np.abs(denom).min() / np.hypot(h[2, 0], h[2, 1])
+        if nearest < min_horizon_distance * np.sqrt(max(polygon_area(poly), 0.0)):
+            return False
     moved = transform_points(h, poly)
     a0, a1 = polygon_area(poly), polygon_area(moved)
     if a0 <= 0 or not (1.0 / max_area_change <= a1 / a0 <= max_area_change):

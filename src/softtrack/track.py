@@ -275,7 +275,9 @@ def fit_and_move(tr: Track, config: TrackerConfig,
     motion = motion_model.fit(ref, cur, config)
     if motion is None:
         return None, "no motion fits the trackers"
-    if not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, config.max_area_change):
+    horizon = config.track_horizon_distance
+    if not geometry.is_plausible_quad_warp(motion.h, tr.ref_polygon, config.max_area_change,
+                                           allow_horizon_in_view=horizon > 0, min_horizon_distance=horizon):
         return None, "implausible warp"
     polygon = motion.move_polygon(tr.ref_polygon)
     if not motion_model.is_fold_free(motion, tr.ref_polygon, polygon):

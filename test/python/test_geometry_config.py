@@ -79,6 +79,28 @@ def test_a_warp_with_its_horizon_between_the_origin_and_the_ac():
     assert geometry.is_plausible_quad_warp(np.eye(3), ac, 3.0)
 
 
+def test_the_horizon_bound_is_in_ac_sizes_and_does_not_depend_on_where_the_origin_is():
+    ac = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])  # size 100
+    # the horizon x = -400: 400 px (4 AC sizes) from the nearest vertex, the origin on the AC's side
+    h = np.array([[1.0, 0, 0], [0, 1.0, 0], [1 / 400.0, 0, 1.0]])
+    moved = geometry.transform_points(h, ac)
+    assert 1 / 3.0 < geometry.polygon_area(moved) / geometry.polygon_area(ac) < 1.0  # the AC is fine
+    for shift in (0.0, 350.0, 1000.0):  # the AC and its warp moved across the image together
+        t = np.array([[1.0, 0, shift], [0, 1.0, 0], [0, 0, 1.0]])
+        h_here, ac_here = t @ h @ np.linalg.inv(t), ac + [shift, 0.0]
+        for k, plausible in ((2.0, True), (3.9, True), (4.1, False), (6.0, False)):
+            assert geometry.is_plausible_quad_warp(h_here, ac_here, 3.0, allow_horizon_in_view=True,
+                                                   min_horizon_distance=k) is plausible, (shift, k)
+        assert geometry.is_plausible_quad_warp(-h_here, ac_here, 3.0, allow_horizon_in_view=True,
+                                               min_horizon_distance=2.0)
+    # the origin-side rule refuses the same warp once the horizon lies between the origin and the AC
+    shifted = np.array([[1.0, 0, 1000.0], [0, 1.0, 0], [0, 0, 1.0]])
+    assert geometry.is_plausible_quad_warp(h, ac, 3.0)
+    assert not geometry.is_plausible_quad_warp(shifted @ h @ np.linalg.inv(shifted), ac + [1000.0, 0.0], 3.0)
+    # a bound refuses nothing affine (no horizon)
+    assert geometry.is_plausible_quad_warp(np.eye(3), ac, 3.0, allow_horizon_in_view=True, min_horizon_distance=50.0)
+
+
 def test_presets_carry_the_thesis_values():
     thesis = TrackerConfig.preset("thesis")
     for key, value in THESIS_OVERRIDES.items():

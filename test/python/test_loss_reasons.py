@@ -55,3 +55,8 @@ def test_says_how_the_ac_was_claimed_again_after_a_blackout(real3_across_blackou
     assert 191 - 160 <= int(frame) <= 192 - 160 and phase == "tracking" and float(jaccard) >= 0.8, again
     summary = next(line for line in lines if line.startswith("claimed again (how"))
     assert "by the scene right" in summary and "wrong" not in summary, summary
+    # the suite's share, from the same claims: the AC is claimed on every present frame but the
+    # first one after the black-out at worst
+    low = next(line for line in lines if line.startswith("AC claimed where an instrument covers under half"))
+    assert float(low.split(":")[1].split("%")[0]) >= 90.0, low
+    assert any(line.startswith("re-initializations (") for line in lines), out.stdout

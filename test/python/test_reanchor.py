@@ -176,11 +176,14 @@ def real4_until_the_blackout(tmp_path_factory):
 
 def track_real4(scene, *params):
     """`softtrack track` on the scene with template re-finds off (no template matches enough, no
-    deformed re-find) and the AC's own trackers alone (no ring around it, which keeps it under the
-    instrument), so that the AC lost under the instrument is claimed again by the scene's motion;
-    each frame's Jaccard (None: nothing claimed)."""
+    deformed re-find), the AC's own trackers alone (no ring around it, which keeps it under the
+    instrument) and the origin-side horizon rule (``track_horizon_distance`` 0, which refuses the
+    warp of frame 57: with the default bound the AC is tracked on under the instrument until frame
+    88, lost with too few trackers, and not claimed again by the scene), so that the AC lost under
+    the instrument is claimed again by the scene's motion; each frame's Jaccard (None: nothing
+    claimed)."""
     return track_scene(scene, "min_reinit_inliers=100000", "refind_deformable=false", "surround_width=0",
-                       "min_visible_fraction=0.35", *params)
+                       "min_visible_fraction=0.35", "track_horizon_distance=0", *params)
 
 
 def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):
