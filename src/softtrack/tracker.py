@@ -162,6 +162,7 @@ class Tracker:
         #: softtrack.reanchor), and (frame, why) of the last re-anchoring done, adopted or not
         self.reanchors = 0
         self.last_reanchor: Optional[Tuple[int, str]] = None
+        self._reanchor_asked: Optional[int] = None  #: the lineage of the last track re-anchoring was asked for
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: why the last tracking step failed (softtrack.track.advance's reason; for logs and tests)
         self.last_failure: str = ""
@@ -427,11 +428,18 @@ class Tracker:
         return self._result(t0, claim=False)
 
     def _maybe_reanchor(self, p: Processed) -> None:
-        """Every reanchor_interval frames of a track, when the instruments cover at most
-        reanchor_max_covered of the AC, hands the worker a re-anchoring of this frame's AC to the
-        surgeon's template (softtrack.reanchor)."""
+        """Every reanchor_interval frames of a track, and on the first frame of a re-found track
+        (a re-initialization or a scene recovery) that the instruments leave uncovered, when the
+        instruments cover at most reanchor_max_covered of the AC, hands the worker a re-anchoring
+        of this frame's AC to the surgeon's template (softtrack.reanchor). An AC re-found while an
+        instrument covered part of it was placed from its visible part alone: on exp3 (frame
+        333, a third covered) 1.46x too large, claimed at J 0.68 until the re-anchoring of the
+        track's tenth frame redrew it."""
         cfg, tr, worker = self.config, self._track, self._worker
-        if cfg.reanchor_interval <= 0 or worker is None or tr.motion is None or tr.frames % cfg.reanchor_interval:
+        if cfg.reanchor_interval <= 0 or worker is None or tr.motion is None:
+            return
+        first_of_refound = tr.hops > 0 and self._reanchor_asked != tr.lineage
+        if tr.frames % cfg.reanchor_interval and not first_of_refound:
             return
         surgeon = self.buffer.surgeon
         if surgeon is None or surgeon.patch is None:
@@ -439,6 +447,7 @@ class Tracker:
         covering = self._instruments(p, covering=True)
         if covering is not None and covered_fraction(covering, tr.polygon) > cfg.reanchor_max_covered:
             return
+        self._reanchor_asked = tr.lineage
         # a track 0 re-finds from the drawing is the surgeon's own: its motion is from the drawing's frame
         worker.submit_reanchor(self._frame, p, surgeon, tr.polygon.copy(), tr.motion, tr.lineage, covering,
                                tr.hops == 0)
