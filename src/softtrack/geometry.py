@@ -162,6 +162,21 @@ def polygon_mask(poly: np.ndarray, shape: Tuple[int, int]) -> np.ndarray:
     return mask
 
 
+
+def in_view_fraction(poly: np.ndarray, size: Tuple[int, int]) -> float:
+    """The share of ``poly``'s area inside a ``size`` = (width, height) image: 1.0 when it lies
+    wholly inside (no raster needed, the common case), else its raster's pixel count over its
+    area; 0.0 for a polygon without area."""
+    pts = np.asarray(poly, np.float64).reshape(-1, 2)
+    w, h = size
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if lo[0] >= 0 and lo[1] >= 0 and hi[0] <= w - 1 and hi[1] <= h - 1:
+        return 1.0
+    area = polygon_area(pts)
+    if area <= 0:
+        return 0.0
+    return cv2.countNonZero(polygon_mask(pts, (h, w))) / area
+
 def mask_jaccard(a: np.ndarray, b: np.ndarray) -> float:
     """Jaccard index |a and b| / |a or b| of two boolean-like masks (1.0 when both are empty)."""
     a, b = a > 0, b > 0

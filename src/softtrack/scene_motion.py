@@ -149,14 +149,13 @@ class SceneMotion:
         block, so that an AC half under an instrument still counts as half seen."""
         cfg = self.config
         poly = geometry.transform_points(self.h, self.ref_polygon)
-        area = geometry.polygon_area(poly)
-        mask = geometry.polygon_mask(poly, gray.shape)
-        visible = float(np.count_nonzero(mask)) / area if area > 0 else 0.0
+        visible = geometry.in_view_fraction(poly, (gray.shape[1], gray.shape[0]))
         if visible < cfg.scene_min_visible:
             self.unseen = True
         if visible < cfg.scene_min_visible or not geometry.is_plausible_quad_warp(
                 self.h, self.ref_polygon, cfg.max_area_change):
             return Prediction(poly, 0.0, visible, False)
+        mask = geometry.polygon_mask(poly, gray.shape)
         score = appearance_score(gray, self.ref_smooth, self.h @ self.h_appearance, mask, cfg.scene_block,
                                  cfg.scene_block_ncc)
         return Prediction(poly, score, visible, score >= cfg.scene_min_matched, plausible=True)

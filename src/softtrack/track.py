@@ -287,17 +287,9 @@ def fit_and_move(tr: Track, config: TrackerConfig,
 
 def left_the_view(polygon: np.ndarray, size: Tuple[int, int], min_in_view: float) -> bool:
     """Whether less than ``min_in_view`` of ``polygon``'s area lies inside a ``size`` = (w, h)
-    frame."""
-    poly = np.asarray(polygon, np.float64).reshape(-1, 2)
-    w, hgt = size
-    lo, hi = poly.min(axis=0), poly.max(axis=0)
-    if lo[0] >= 0 and lo[1] >= 0 and hi[0] <= w - 1 and hi[1] <= hgt - 1:
-        return False  # wholly inside: the common case, no raster needed
-    area = geometry.polygon_area(poly)
-    if area <= 0:
-        return True
-    inside = cv2.countNonZero(geometry.polygon_mask(poly, (hgt, w)))
-    return inside < min_in_view * area
+    frame; one wholly outside it, or without area, always has."""
+    share = geometry.in_view_fraction(polygon, size)
+    return share < min_in_view or share == 0.0
 
 
 def piled_up(tr: Track, motion, polygon: np.ndarray, size: Tuple[int, int], config: TrackerConfig) -> bool:

@@ -175,3 +175,16 @@ def test_self_intersection_agrees_with_the_pair_by_pair_test():
         assert geometry.is_self_intersecting(poly) == expected, poly.tolist()
         verdicts.append(expected)
     assert 30 < sum(verdicts) < 270  # both verdicts were tried
+
+
+def test_in_view_fraction_is_the_share_of_the_area_inside_the_image():
+    square = np.array([[10.0, 10.0], [50.0, 10.0], [50.0, 50.0], [10.0, 50.0]])
+    assert geometry.in_view_fraction(square, (100, 80)) == 1.0
+    half_out = square + [-30.0, 0.0]  # x from -20 to 20: half of it left of the image
+    assert abs(geometry.in_view_fraction(half_out, (100, 80)) - 0.5) < 0.05
+    assert geometry.in_view_fraction(square + [200.0, 0.0], (100, 80)) == 0.0
+    assert geometry.in_view_fraction(np.array([[-5.0, 5.0], [5.0, 5.0], [15.0, 5.0]]), (100, 80)) == 0.0
+    # what the tracking step calls leaving the view
+    from softtrack.track import left_the_view
+    assert not left_the_view(half_out, (100, 80), 0.4) and left_the_view(half_out, (100, 80), 0.6)
+    assert left_the_view(square + [200.0, 0.0], (100, 80), 0.0)
