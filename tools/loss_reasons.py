@@ -10,7 +10,8 @@ Prints one line per frame (every N-th with ``--every``): frame, visibility, the 
 of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or there is no truth) and,
 on the frame a tracking step failed, its reason (``Tracker.last_failure``); on the frame the AC is
 claimed again after a loss, how ("by the scene": the scene's motion, ``Tracker.scene_recoveries``;
-"by templates": a re-initialization), the reliability index it was claimed with and its re-finds
+"by templates": a re-initialization; "once checked": a re-found AC held while instruments
+covered it, ``refind_hold_covered``, claimed once its re-anchoring came back), the reliability index it was claimed with and its re-finds
 from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0); the
 share of the frames with an instrument over less than half of the AC in which it is claimed (as
 ``softtrack suite`` counts it); the count of each reason; the count of re-claims by how and
@@ -87,7 +88,7 @@ def main(argv=None) -> int:
         for i, (path, gt) in enumerate(zip(frames, truth)):
             frame = cv2.imread(str(path))  # read as each comes, as softtrack track reads its folder
             wait_until_due(start, i, args.fps)
-            scene_before = tracker.scene_recoveries
+            scene_before, held_before = tracker.scene_recoveries, tracker.held
             refinds_before = sum(o.accepted for o in tracker.reinit_history)
             result = tracker.init(frame, polygon) if i == 0 else tracker.update(frame)
             claims[gt.get("frame", i)] = {"polygon": result.polygon}
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
             if i and result.polygon is not None and not claimed_before:
                 how = ("by the scene" if tracker.scene_recoveries > scene_before else
                        "by templates" if sum(o.accepted for o in tracker.reinit_history) > refinds_before
-                       else "by ?")
+                       else "once checked" if held_before else "by ?")
                 reclaims[how, "wrong" if jac is not None and jac < args.bad else "right"] += 1
                 # never on a frame that failed: nothing is claimed there
                 reliability = "-" if result.reliability is None else f"{result.reliability:.2f}"

@@ -46,6 +46,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "reanchor_interval": 0,
     "surround_width": 0.0,
     "track_horizon_distance": 0.0,
+    "refind_hold_covered": 1.0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -270,6 +271,18 @@ class TrackerConfig:
     reanchor_min_score: float = 0.9
     reanchor_min_overlap: float = 0.3
     reanchor_min_gain: float = 0.05
+    #: an AC re-found (a re-initialization or a scene recovery) while instruments cover more than
+    #: refind_hold_covered of it is placed from its visible part alone, and is not claimed until
+    #: its first re-anchoring (asked on the first frame the instruments leave it uncovered) has
+    #: come back: on exp3 such an AC, re-found a third covered, was 1.46x too large and claimed
+    #: at J 0.68 until the re-anchoring redrew it. 1 = never held (the thesis; and whenever
+    #: re-anchoring is off: then nothing would check it). Chosen for safety, checked on the
+    #: real-texture scenes (tools/loss_reasons.py --fps 25, 25 Dec 2026, two runs each; 1 -> 0.1):
+    #: claimed where the instrument covers under half real1 95.1/95.5 -> 96.3/95.5 %, real2
+    #: 97.9 -> 98.3, held-out real3 98.4/98.0 -> 98.0/98.0, real4 98.8/96.9 -> 98.0/96.1 (the
+    #: target, 95 %, met in every run), no frame below J 0.7 either way; on exp3 it withholds
+    #: right ACs too (claimed 78.8/77.7 -> 76.4/74.7 %, mean J 0.771/0.765 -> 0.750/0.733)
+    refind_hold_covered: float = 0.1
 
     # --- 4. failure detection -----------------------------------------------------------------
     #: tracking fails when the AC, warped back by the fitted motion into the frame its track
@@ -625,9 +638,10 @@ class TrackerConfig:
                              f"{self.fill_empty_radius} and {self.fill_empty_frames}")
         if not (self.reanchor_interval >= 0 and 0 <= self.reanchor_max_covered <= 1
                 and 0 <= self.reanchor_min_score <= 1 and 0 <= self.reanchor_min_overlap <= 1
-                and -1 <= self.reanchor_min_gain <= 2):
+                and -1 <= self.reanchor_min_gain <= 2 and 0 <= self.refind_hold_covered <= 1):
             raise ValueError("need reanchor_interval >= 0, reanchor_max_covered, reanchor_min_score and "
-                             "reanchor_min_overlap in [0, 1], reanchor_min_gain in [-1, 2]")
+                             "reanchor_min_overlap in [0, 1], reanchor_min_gain in [-1, 2], "
+                             "refind_hold_covered in [0, 1]")
         if self.track_horizon_distance < 0:
             raise ValueError(f"track_horizon_distance must be >= 0, not {self.track_horizon_distance}")
         if not (self.surround_width >= 0 and self.surround_trackers >= 0):

@@ -22,7 +22,10 @@ every change between them are in :meth:`Tracker._transition` (the table ``TRANSI
   (softtrack.reinit_worker): ``update`` returns at once; the worker, having found the AC in frame
   k, tracks it forward through the frames that arrived meanwhile, and the next ``update`` adopts
   it in the current frame. Realtime also follows the scene's motion from the last good frame and
-  re-claims the AC where that puts it, when it looks as it did (softtrack.scene_motion).
+  re-claims the AC where that puts it, when it looks as it did (softtrack.scene_motion). An AC
+  re-found while instruments cover part of it is tracked but not claimed (the phase still says
+  ``reinit``) until the surgeon's template has been aligned with it on an uncovered frame
+  (``refind_hold_covered``; :meth:`Tracker._hold_if_covered`).
 
 A frame without usable tissue texture (softtrack.visibility) claims nothing and is not tracked
 into; ``cut()`` says the next frame does not continue the previous one (a time jump).
@@ -163,6 +166,9 @@ class Tracker:
         self.reanchors = 0
         self.last_reanchor: Optional[Tuple[int, str]] = None
         self._reanchor_asked: Optional[int] = None  #: the lineage of the last track re-anchoring was asked for
+        #: the lineage of a re-found track not claimed until its first re-anchoring has come back
+        #: (refind_hold_covered; None: nothing held)
+        self._held: Optional[int] = None
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: why the last tracking step failed (softtrack.track.advance's reason; for logs and tests)
         self.last_failure: str = ""
@@ -261,7 +267,8 @@ class Tracker:
 
     @property
     def phase(self) -> str:
-        return self._phase.value
+        """The phase as TrackResult says it: a held AC (``held``) is still being re-found."""
+        return REINIT.value if self.held else self._phase.value
 
     @property
     def reinit_running(self) -> bool:
@@ -276,6 +283,12 @@ class Tracker:
         if tr is None:
             return np.zeros((0, 2), np.float32)
         return tr.points / self.config.scale
+
+    @property
+    def held(self) -> bool:
+        """Whether the AC is tracked but not claimed: re-found while instruments covered more than
+        refind_hold_covered of it, it waits for its first re-anchoring (for logs and tests)."""
+        return self._track is not None and self._held == self._track.lineage
 
     @property
     def occluded_trackers(self) -> int:
@@ -384,10 +397,13 @@ class Tracker:
         lost = self._lost(self._track)
         if self._step(p):
             self._transition("tracked")
-            self._maybe_offer_template(p, synchronous=False)
+            held = self.held  # a held AC may be wrong: neither a template nor a look to return to
+            if not held:
+                self._maybe_offer_template(p, synchronous=False)
             self._maybe_reanchor(p)
             track = self._track
-            if track.h is not None and len(track.points) >= self.config.buffer_features_live * track.n_started:
+            if not held and track.h is not None and \
+                    len(track.points) >= self.config.buffer_features_live * track.n_started:
                 self._healthy.append((p.gray, track.h, track.lineage))
             self._prev = p
             return self._result(t0, claim=True)
@@ -460,6 +476,8 @@ class Tracker:
             return
         frame, lineage, found, why = done
         tr = self._track
+        if lineage == self._held:
+            self._held = None  # checked on an uncovered frame: redrawn, or as good as the template's
         if found is not None:
             if tr is None or tr.lineage != lineage:
                 why = "its track has ended"
@@ -471,10 +489,28 @@ class Tracker:
         self.last_reanchor = (frame, why)
 
     def _found(self, p: Processed, t0: float) -> TrackResult:
-        """Back to tracking on this frame after a re-initialization or a scene recovery."""
+        """Back to tracking on this frame after a re-initialization or a scene recovery; held
+        unclaimed when instruments cover more than refind_hold_covered of the AC (_hold_if_covered)."""
         self._transition("found")
         self._prev = p
+        self._hold_if_covered(p)
         return self._result(t0, claim=True)
+
+    def _hold_if_covered(self, p: Processed) -> None:
+        """Holds the claim of the AC just re-found when instruments cover more than
+        refind_hold_covered of it, until its first re-anchoring (asked on the first frame they
+        leave it uncovered, _maybe_reanchor) comes back (_adopt_reanchor). Placed from its
+        visible part alone, such an AC can be much too large: on exp3, re-found a third covered,
+        1.46x the true area, claimed at J 0.68 until the re-anchoring redrew it. Nothing is held
+        when nothing would check it (re-anchoring off, or no surgeon's template to align)."""
+        cfg, tr = self.config, self._track
+        surgeon = self.buffer.surgeon
+        if cfg.refind_hold_covered >= 1 or cfg.reanchor_interval <= 0 or tr is None or tr.hops == 0 or \
+                surgeon is None or surgeon.patch is None:
+            return
+        covering = self._instruments(p, covering=True)
+        if covering is not None and covered_fraction(covering, tr.polygon) > cfg.refind_hold_covered:
+            self._held = tr.lineage
 
     def _ensure_worker(self) -> ReinitWorker:
         if self._worker is None:  # closed (e.g. at shutdown) and used again
@@ -687,12 +723,13 @@ class Tracker:
 
     def _result(self, t0: float, claim: bool) -> TrackResult:
         tr = self._track
-        has = claim and tr is not None
+        held = tr is not None and self._held == tr.lineage
+        has = claim and tr is not None and not held
         s = self.config.scale
         occluded = self._occluded_fraction(tr) if has else None
         return TrackResult(
             polygon=tr.polygon / s if has else None,
-            phase=self._phase.value,
+            phase=self.phase,
             reliability=tr.reliability if has else None,
             tracker_reliability=(len(tr.points) / max(1, tr.n_started)) if has else None,
             trackers=len(tr.points) if tr is not None else 0,

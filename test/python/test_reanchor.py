@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from softtrack import geometry, motion_model
+from softtrack import geometry, motion_model, synthetic
 from softtrack.config import TrackerConfig
 from softtrack.evaluation.metrics import jaccard
 from softtrack.features import detect, make_detector
@@ -22,6 +22,7 @@ from softtrack.preprocess import feature_image, preprocess
 from softtrack.reanchor import outline_correspondence, reanchor, resample_outline
 from softtrack.tracker import TRACKING, Tracker
 from conftest import track_scene, write_scene
+from test_instruments import composite, irrigator_cutout
 from test_reinit_deformed import (PAN, POLYGON, best_homography, displacement, other_tissue_frames, render,
                                   source_frame, true_polygon)
 
@@ -221,9 +222,72 @@ def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_
     assert min(claimed) >= 0.85, f"J {min(claimed):.3f} with re-anchoring"
 
 
+#: the real irrigator lies over the AC's right part in frames [IRRIGATOR_FROM, IRRIGATOR_UNTIL)
+IRRIGATOR_FROM, IRRIGATOR_UNTIL = 15, 50
+
+
+@pytest.fixture(scope="module")
+def blackout_then_uncovered():
+    """conftest's blackout_sequence (black frames 25-29, then the view jumps), 90 frames long: 40
+    frames after the irrigator has left, for the re-anchoring to come back on a loaded machine
+    (measured: 3 frames idle, 14 with a scene being rendered on the other core)."""
+    return synthetic.make_sequence(90, synthetic.Motion(pan=(1.5, 0.8), jumps=[(30, 45.0, 25.0)]),
+                                   blackouts=[(25, 30)])
+
+
+def track_refound_under_the_irrigator(seq, **overrides):
+    """The realtime tracker, paced at 25 fps, on ``seq`` (blackout_then_uncovered) with a real irrigator (tools frame 0005, cut out with its
+    mask) over the right part of the AC from before the black-out until frame IRRIGATOR_UNTIL:
+    the AC is re-found while the instrument covers about a fifth of it. Per frame: (result,
+    Jaccard or None, whether the tracker held its AC)."""
+    crop, cut = irrigator_cutout(2.0)
+    tr = Tracker(TrackerConfig.preset("realtime", **overrides))
+    tr.init(seq.frames[0], seq.polygon)
+    out, start = [], time.perf_counter()
+    for k in range(1, len(seq.frames)):
+        frame, truth = seq.frames[k], seq.truth[k]
+        if truth is not None and IRRIGATOR_FROM <= k < IRRIGATOR_UNTIL:
+            x0, x1, y0 = truth[:, 0].min(), truth[:, 0].max(), truth[:, 1].min()
+            frame = composite(frame, crop, cut, (x1 - 0.6 * (x1 - x0) - 0.1 * crop.shape[1],
+                                                 y0 - 0.3 * crop.shape[0]))
+        time.sleep(max(0.0, start + k / 25.0 - time.perf_counter()))
+        r = tr.update(frame)
+        j = None if r.polygon is None or truth is None else geometry.polygon_jaccard(r.polygon, truth)
+        out.append((r, j, tr.held))
+    tr.close()
+    return out
+
+
+def test_an_ac_refound_under_an_instrument_is_claimed_only_once_checked_uncovered(blackout_then_uncovered):
+    """Re-found after the black-out while the irrigator covers a fifth of it, the AC is tracked
+    but not claimed (phase reinit, no polygon: valid=false for a robot) until the surgeon's
+    template has been aligned with it on a frame the instrument leaves uncovered; then it is
+    claimed, on the tissue. On exp3 such an AC, placed from its visible part, was claimed 1.46x
+    too large (J 0.68). With refind_hold_covered 1 (never held) the same AC is claimed under the
+    instrument: what the hold withholds."""
+    held = track_refound_under_the_irrigator(blackout_then_uncovered)
+    after_blackout = range(30 - 1, IRRIGATOR_UNTIL - 1)  # frame k is held[k - 1]
+    assert sum(held[i][2] for i in after_blackout) >= 10, "the AC was not re-found under the instrument"
+    for i in after_blackout:
+        r, _, is_held = held[i]
+        if is_held:
+            assert r.polygon is None and r.phase == "reinit" and r.occluded_fraction is None, i + 1
+    claimed_again = [i + 1 for i in range(IRRIGATOR_UNTIL - 1, len(held)) if held[i][0].polygon is not None]
+    assert claimed_again, "not claimed again after the instrument left"
+    assert claimed_again == list(range(claimed_again[0], len(held) + 1)), "claimed, then not"
+    assert min(held[k - 1][1] for k in claimed_again) >= 0.9
+
+    never = track_refound_under_the_irrigator(blackout_then_uncovered, refind_hold_covered=1.0)
+    assert not any(is_held for _, _, is_held in never)
+    assert sum(never[i][0].polygon is not None for i in after_blackout) >= 10
+
+
 def test_reanchoring_is_realtime_only_and_checked():
     assert TrackerConfig.preset("thesis").reanchor_interval == 0
+    assert TrackerConfig.preset("thesis").refind_hold_covered == 1.0
     for bad in ({"reanchor_interval": -1}, {"reanchor_min_score": 1.5}, {"reanchor_max_covered": -0.1},
                 {"reanchor_min_overlap": 2.0}):
         with pytest.raises(ValueError, match="reanchor"):
             TrackerConfig(**bad)
+    with pytest.raises(ValueError, match="refind_hold_covered"):
+        TrackerConfig(refind_hold_covered=1.5)
