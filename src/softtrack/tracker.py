@@ -602,12 +602,13 @@ class Tracker:
         if not self.config.instrument_masking:
             return None
         # three frames, not two: a tracking step asks for this frame, then for the previous one.
-        # With two, one miss on the previous frame (a re-find's AC is adopted with a Processed of
-        # its own, _refinding_realtime) queued it after this frame, and from then on every step
-        # evicted its previous frame and made its masks again: 1.3 ms at 640x360, on a third of
-        # softtrack bench's frames
+        # With two, one miss on the previous frame queued it after this frame, and from then on
+        # every step evicted its previous frame and made its masks again: 1.3 ms at 640x360, on a
+        # third of softtrack bench's frames. Looked up by the colour image, which is all the masks
+        # are made from: a re-find's AC is adopted with a Processed of its own around this frame's
+        # colour image (_refinding_realtime), whose masks are this frame's
         for frame, pending in self._instrument_masks:
-            if frame is p:
+            if frame.color is p.color:
                 return pending.result()[0 if covering else 1]
         masks = instrument_masks(p.color, self.config, self._ac_size)
         done = concurrent.futures.Future()
