@@ -111,6 +111,9 @@ def main(argv=None) -> int:
                 # never on a frame that failed: nothing is claimed there
                 reliability = "-" if result.reliability is None else f"{result.reliability:.2f}"
                 why = f"claimed again {how}, reliability {reliability}, hops {result.refind_hops}"
+            if tracker.held and not held_before:
+                why = (f"{why + '; ' if why else ''}re-found, held: instruments cover "
+                       f"{tracker.held_covered:.2f} of it")
             claimed_before = result.polygon is not None
             if i % args.every == 0 or why:
                 print(i, gt["visibility"], f"{gt.get('instrument_fraction', 0.0):.2f}", result.phase,

@@ -79,7 +79,11 @@ class TrackerConfig:
     #: of test_instruments' real clip grows by 35 % on the frame the irrigator leaves and stays at
     #: J 0.70 (claimed), and holding the occlusion prior one frame longer, which cures that, made a
     #: wrong template re-find on the simulator's exp4 (J 0.62, 125 frames). Kept "color"
-    #: (docs/results.md, "The enhancement on one channel").
+    #: (docs/results.md, "The enhancement on one channel"). Rechecked on 25 Dec with the code
+    #: of then (loss_reasons --fps 25, two runs): "lightness" real1 0.830/0.828 against
+    #: 0.853-0.857 (claimed where the instrument covers under half 94.3/93.5 % against
+    #: 95.5-96.3: under the 95 % target), real2 0.861/0.864 against 0.873, exp4 0.883 against
+    #: 0.913; real3/real4 the same. Kept "color" ("The enhancement on one channel, again")
     enhance_on: str = "color"
     clahe_clip_limit: float = 3.0  #: CLAHE on the L channel of Lab, or on the gray image
     clahe_tiles: int = 8  #: CLAHE tile grid (tiles x tiles)

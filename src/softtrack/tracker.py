@@ -169,6 +169,8 @@ class Tracker:
         #: the lineage of a re-found track not claimed until its first re-anchoring has come back
         #: (refind_hold_covered; None: nothing held)
         self._held: Optional[int] = None
+        #: the share the instruments covered of the last AC held, on the frame it was found (for logs)
+        self.held_covered: Optional[float] = None
         self.last_reinit: Optional[ReinitOutcome] = None  #: for logs and tests
         #: why the last tracking step failed (softtrack.track.advance's reason; for logs and tests)
         self.last_failure: str = ""
@@ -509,8 +511,9 @@ class Tracker:
                 surgeon is None or surgeon.patch is None:
             return
         covering = self._instruments(p, covering=True)
-        if covering is not None and covered_fraction(covering, tr.polygon) > cfg.refind_hold_covered:
-            self._held = tr.lineage
+        covered = 0.0 if covering is None else covered_fraction(covering, tr.polygon)
+        if covered > cfg.refind_hold_covered:
+            self._held, self.held_covered = tr.lineage, covered
 
     def _ensure_worker(self) -> ReinitWorker:
         if self._worker is None:  # closed (e.g. at shutdown) and used again
