@@ -162,7 +162,6 @@ def polygon_mask(poly: np.ndarray, shape: Tuple[int, int]) -> np.ndarray:
     return mask
 
 
-
 def in_view_fraction(poly: np.ndarray, size: Tuple[int, int]) -> float:
     """The share of ``poly``'s area inside a ``size`` = (width, height) image: 1.0 when it lies
     wholly inside (no raster needed, the common case), else its raster's pixel count over its
@@ -176,6 +175,7 @@ def in_view_fraction(poly: np.ndarray, size: Tuple[int, int]) -> float:
     if area <= 0:
         return 0.0
     return cv2.countNonZero(polygon_mask(pts, (h, w))) / area
+
 
 def mask_jaccard(a: np.ndarray, b: np.ndarray) -> float:
     """Jaccard index |a and b| / |a or b| of two boolean-like masks (1.0 when both are empty)."""

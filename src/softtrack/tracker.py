@@ -454,13 +454,11 @@ class Tracker:
         333, a third covered) 1.46x too large, claimed at J 0.68 until the re-anchoring of the
         track's tenth frame redrew it."""
         cfg, tr, worker = self.config, self._track, self._worker
-        if cfg.reanchor_interval <= 0 or worker is None or tr.motion is None:
+        surgeon = self._reanchor_template()
+        if surgeon is None or worker is None or tr.motion is None:
             return
         first_of_refound = tr.hops > 0 and self._reanchor_asked != tr.lineage
         if tr.frames % cfg.reanchor_interval and not first_of_refound:
-            return
-        surgeon = self.buffer.surgeon
-        if surgeon is None or surgeon.patch is None:
             return
         covering = self._instruments(p, covering=True)
         if covering is not None and covered_fraction(covering, tr.polygon) > cfg.reanchor_max_covered:
@@ -469,6 +467,14 @@ class Tracker:
         # a track 0 re-finds from the drawing is the surgeon's own: its motion is from the drawing's frame
         worker.submit_reanchor(self._frame, p, surgeon, tr.polygon.copy(), tr.motion, tr.lineage, covering,
                                tr.hops == 0)
+
+    def _reanchor_template(self):
+        """The surgeon's template re-anchoring aligns with the tracked AC; None when re-anchoring
+        is off (reanchor_interval 0) or the template has no patch to align."""
+        surgeon = self.buffer.surgeon
+        if self.config.reanchor_interval <= 0 or surgeon is None or surgeon.patch is None:
+            return None
+        return surgeon
 
     def _adopt_reanchor(self, done) -> None:
         """Redraws the tracked AC's reference outline as the worker's re-anchoring found it
@@ -506,9 +512,7 @@ class Tracker:
         1.46x the true area, claimed at J 0.68 until the re-anchoring redrew it. Nothing is held
         when nothing would check it (re-anchoring off, or no surgeon's template to align)."""
         cfg, tr = self.config, self._track
-        surgeon = self.buffer.surgeon
-        if cfg.refind_hold_covered >= 1 or cfg.reanchor_interval <= 0 or tr is None or tr.hops == 0 or \
-                surgeon is None or surgeon.patch is None:
+        if cfg.refind_hold_covered >= 1 or tr is None or tr.hops == 0 or self._reanchor_template() is None:
             return
         covering = self._instruments(p, covering=True)
         covered = 0.0 if covering is None else covered_fraction(covering, tr.polygon)
@@ -727,8 +731,7 @@ class Tracker:
 
     def _result(self, t0: float, claim: bool) -> TrackResult:
         tr = self._track
-        held = tr is not None and self._held == tr.lineage
-        has = claim and tr is not None and not held
+        has = claim and tr is not None and not self.held
         s = self.config.scale
         occluded = self._occluded_fraction(tr) if has else None
         return TrackResult(
