@@ -6,6 +6,8 @@ tracker-level tests use the real in-vivo panning sequence of conftest with the r
 and the real-texture scene real4 through `softtrack track`.
 """
 
+import functools
+import json
 import time
 
 import cv2
@@ -21,7 +23,7 @@ from softtrack.motion_model import Motion
 from softtrack.preprocess import feature_image, preprocess
 from softtrack.reanchor import outline_correspondence, reanchor, resample_outline
 from softtrack.tracker import TRACKING, Tracker
-from conftest import track_scene, write_scene
+from conftest import run_cli, track_scene, write_scene
 from test_instruments import composite, irrigator_cutout
 from test_reinit_deformed import (PAN, POLYGON, best_homography, displacement, other_tissue_frames, render,
                                   source_frame, true_polygon)
@@ -235,23 +237,36 @@ def blackout_then_uncovered():
                                    blackouts=[(25, 30)])
 
 
+@functools.cache
+def large_irrigator():
+    """irrigator_cutout at twice the size, cut out once (every covered frame pastes it)."""
+    return irrigator_cutout(2.0)
+
+
+def under_the_irrigator(seq, k):
+    """Frame ``k`` of ``seq`` (blackout_then_uncovered), with the real irrigator (tools frame
+    0005, cut out with its mask) over the right part of the AC in frames [IRRIGATOR_FROM,
+    IRRIGATOR_UNTIL): about a fifth of it covered."""
+    frame, truth = seq.frames[k], seq.truth[k]
+    if truth is None or not IRRIGATOR_FROM <= k < IRRIGATOR_UNTIL:
+        return frame
+    crop, cut = large_irrigator()
+    x0, x1, y0 = truth[:, 0].min(), truth[:, 0].max(), truth[:, 1].min()
+    return composite(frame, crop, cut, (x1 - 0.6 * (x1 - x0) - 0.1 * crop.shape[1], y0 - 0.3 * crop.shape[0]))
+
+
 def track_refound_under_the_irrigator(seq, **overrides):
     """The realtime tracker, paced at 25 fps, on ``seq`` (blackout_then_uncovered) with a real irrigator (tools frame 0005, cut out with its
     mask) over the right part of the AC from before the black-out until frame IRRIGATOR_UNTIL:
     the AC is re-found while the instrument covers about a fifth of it. Per frame: (result,
     Jaccard or None, whether the tracker held its AC)."""
-    crop, cut = irrigator_cutout(2.0)
     tr = Tracker(TrackerConfig.preset("realtime", **overrides))
     tr.init(seq.frames[0], seq.polygon)
     out, start = [], time.perf_counter()
     for k in range(1, len(seq.frames)):
-        frame, truth = seq.frames[k], seq.truth[k]
-        if truth is not None and IRRIGATOR_FROM <= k < IRRIGATOR_UNTIL:
-            x0, x1, y0 = truth[:, 0].min(), truth[:, 0].max(), truth[:, 1].min()
-            frame = composite(frame, crop, cut, (x1 - 0.6 * (x1 - x0) - 0.1 * crop.shape[1],
-                                                 y0 - 0.3 * crop.shape[0]))
+        truth = seq.truth[k]
         time.sleep(max(0.0, start + k / 25.0 - time.perf_counter()))
-        r = tr.update(frame)
+        r = tr.update(under_the_irrigator(seq, k))
         j = None if r.polygon is None or truth is None else geometry.polygon_jaccard(r.polygon, truth)
         out.append((r, j, tr.held))
     tr.close()
@@ -280,6 +295,36 @@ def test_an_ac_refound_under_an_instrument_is_claimed_only_once_checked_uncovere
     never = track_refound_under_the_irrigator(blackout_then_uncovered, refind_hold_covered=1.0)
     assert not any(is_held for _, _, is_held in never)
     assert sum(never[i][0].polygon is not None for i in after_blackout) >= 10
+
+
+def test_softtrack_track_claims_no_ac_refound_under_an_instrument_until_checked(blackout_then_uncovered, tmp_path):
+    """The same frames through `softtrack track` as a user runs it (a folder, fed at 25 fps): in
+    the JSONL no AC is claimed from the black-out until the irrigator has left (polygon null,
+    phase reinit), and every frame from the first claim after it is claimed on the tissue; with
+    ``--param refind_hold_covered=1`` the AC re-found under the instrument is claimed there."""
+    seq = blackout_then_uncovered
+    (tmp_path / "frames").mkdir()
+    for k in range(len(seq.frames)):
+        cv2.imwrite(str(tmp_path / "frames" / f"{k:04d}.png"), under_the_irrigator(seq, k),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    (tmp_path / "poly.json").write_text(json.dumps({"polygon": seq.polygon.tolist()}))
+
+    def rows(*params):
+        out = tmp_path / f"ac{len(params)}.jsonl"
+        args = [a for p in params for a in ("--param", p)]
+        proc = run_cli("track", tmp_path / "frames", "--polygon", tmp_path / "poly.json", "--output", out,
+                       "--quiet", *args)
+        assert proc.returncode == 0, proc.stderr
+        return [json.loads(line) for line in out.read_text().splitlines()]
+
+    held = rows()
+    covered_after_blackout = range(30, IRRIGATOR_UNTIL)
+    assert all(held[k]["polygon"] is None and held[k]["phase"] == "reinit" for k in covered_after_blackout)
+    claimed_again = [k for k in range(IRRIGATOR_UNTIL, len(held)) if held[k]["polygon"] is not None]
+    assert claimed_again and claimed_again == list(range(claimed_again[0], len(held))), claimed_again[:1]
+    assert min(geometry.polygon_jaccard(np.asarray(held[k]["polygon"]), seq.truth[k]) for k in claimed_again) >= 0.9
+    never = rows("refind_hold_covered=1")
+    assert sum(never[k]["polygon"] is not None for k in covered_after_blackout) >= 10
 
 
 def test_reanchoring_is_realtime_only_and_checked():
