@@ -34,8 +34,8 @@ from softtrack import geometry
 from softtrack.config import MOTION_MODELS  # noqa: F401  (re-exported: config holds the one list)
 
 DEFORMABLE_MODELS = ("mls", "tps")
-__all__ = ["MOTION_MODELS", "DEFORMABLE_MODELS", "Motion", "DeformableMotion", "fit", "is_fold_free",
-           "is_simple", "densify", "locally_consistent"]
+__all__ = ["MOTION_MODELS", "DEFORMABLE_MODELS", "Motion", "DeformableMotion", "fit", "better_prior",
+           "is_fold_free", "is_simple", "densify", "locally_consistent"]
 
 #: neighbours a tracker's residual is compared with (it must agree with half of them to vote)
 _NEIGHBOURS = 8
@@ -115,19 +115,41 @@ class DeformableMotion(Motion):
         return self.apply(densify(ref_polygon))
 
 
-def fit(ref_points: np.ndarray, points: np.ndarray, config) -> Optional[Motion]:
+def fit(ref_points: np.ndarray, points: np.ndarray, config,
+        previous: Optional[np.ndarray] = None) -> Optional[Motion]:
     """The motion of ``config.motion_model`` from the trackers' reference positions to their
     current ones (``(N, 2)`` each), or None when no homography fits (too few or degenerate
-    points).  ``config`` is a :class:`~softtrack.config.TrackerConfig`."""
+    points).  ``config`` is a :class:`~softtrack.config.TrackerConfig`.  ``previous``: the
+    homography of the same reference frame in the frame before, kept as the rigid prior instead
+    of RANSAC's when at least as many trackers agree with it (``config.ransac_keep_previous``)."""
     ref = np.asarray(ref_points, np.float32).reshape(-1, 2)
     cur = np.asarray(points, np.float32).reshape(-1, 2)
     h, mask = cv2.findHomography(ref, cur, cv2.RANSAC, config.ransac_threshold)
     if h is None:
         return None
     inliers = mask.reshape(-1).astype(bool)
+    if previous is not None and config.ransac_keep_previous:
+        h, inliers = better_prior(ref, cur, h, inliers, previous, config.ransac_threshold)
     if config.motion_model == "homography":
         return Motion(h, inliers)
     return _fit_deformable(ref, cur, h, inliers, config)
+
+
+def better_prior(ref: np.ndarray, cur: np.ndarray, h: np.ndarray, inliers: np.ndarray,
+                 previous: np.ndarray, threshold: float):
+    """(homography, (N,) bool inliers): ``previous`` and the trackers within ``threshold`` px of
+    where it puts them, when they are at least as many as ``h``'s ``inliers``; else ``h`` and
+    ``inliers``.  Trackers move little from one frame to the next, so the last frame's motion is
+    a hypothesis as good as any that RANSAC draws, and on deforming tissue, where several locally
+    rigid subsets are about as large, it keeps the prior from jumping between them."""
+    previous = np.asarray(previous, np.float64)
+    if previous.shape != (3, 3) or not np.all(np.isfinite(previous)):
+        return h, inliers
+    with np.errstate(all="ignore"):  # a point sent to infinity is no inlier
+        agree = np.linalg.norm(geometry.transform_points(previous, ref) - cur, axis=1) <= threshold
+    if agree.sum() >= inliers.sum():
+        return previous, agree
+    return h, inliers
 
 
 def _fit_deformable(ref, cur, h0, ransac_inliers, config) -> Motion:

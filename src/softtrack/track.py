@@ -272,7 +272,7 @@ def fit_and_move(tr: Track, config: TrackerConfig,
     ref, cur = tr.ref_points, tr.points
     if anchors is not None and len(anchors[0]):
         ref, cur = np.vstack([ref, anchors[0]]), np.vstack([cur, anchors[1]])
-    motion = motion_model.fit(ref, cur, config)
+    motion = motion_model.fit(ref, cur, config, previous=tr.h)
     if motion is None:
         return None, "no motion fits the trackers"
     horizon = config.track_horizon_distance

@@ -51,6 +51,7 @@ from softtrack.features import detect, make_detector
 from softtrack.instruments import covered_fraction, instrument_masks, tissue_mask
 from softtrack.model_buffer import ModelBuffer, make_template
 from softtrack.preprocess import Processed, equalized_gray, feature_image, preprocess, resize
+from softtrack.reanchor import outline_correspondence
 from softtrack.reinit import ReinitOutcome, place_checked, reinitialize
 from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
@@ -149,6 +150,11 @@ class Tracker:
         self._worker: Optional[ReinitWorker] = None
         self._scene: Optional[SceneMotion] = None
         self._scene_hops = 1  #: hops of an AC the scene recovery would claim
+        #: the scene follower only guesses where the AC is, and the surgeon's template places it
+        #: (scene_surgeon_check: the lost AC was itself re-found, and claiming where its look puts
+        #: it would be one re-find too many)
+        self._scene_surgeon = False
+        self._surgeon_tries = 0  #: plausible predictions since the loss, in that case
         #: (frame, the future of its instrument masks) of the last three frames (_instruments)
         self._instrument_masks: Deque[Tuple[Processed, concurrent.futures.Future]] = \
             collections.deque(maxlen=3)
@@ -327,6 +333,11 @@ class Tracker:
             if before != REINIT and realtime and lost is not None:
                 track, last_good, last_h = lost
                 self._scene_hops = track.hops + 1
+                self._scene_surgeon = not self.config.refind_allowed(self._scene_hops) and \
+                    self.config.scene_surgeon_check and self._reanchor_template() is not None
+                if self._scene_surgeon:
+                    self._scene_hops = 1  # placed from the drawing's own template
+                    self._surgeon_tries = 0
                 if self.config.scene_recovery and last_good is not None and \
                         self.config.refind_allowed(self._scene_hops):
                     self._scene = SceneMotion(self._prev.gray, last_good, self.config,
@@ -564,20 +575,23 @@ class Tracker:
             return False
         if not self._size_consistent(pred.polygon):
             return False
-        if not pred.accepted and not self._worth_aligning(pred, p):
+        if self._scene_surgeon:
+            found = self._placed_by_surgeon(pred, p)
+        elif not pred.accepted and not self._worth_aligning(pred, p):
             return False
-        polygon, score = pred.polygon, pred.score
-        if self.config.scene_align or not pred.accepted:
+        elif self.config.scene_align or not pred.accepted:
             # claimed only if it looks as in the last good frame block by block (as a deformed
             # re-find must; this frame's instruments left out), where the scene's one homography
             # puts it or, when the tissue has deformed meanwhile, where aligning puts it
             found, _ = place_checked(self._scene.patch, self._scene.ref_polygon, self._scene.h, p, self.config,
                                      self._instruments(p, covering=True))
-            if found is None or not self._size_consistent(found.polygon):
-                return False
-            if not pred.accepted and found.score < self.config.scene_deformed_min_score:
-                return False
-            polygon, score = found.polygon, found.score
+            if found is not None and not pred.accepted and found.score < self.config.scene_deformed_min_score:
+                found = None
+        else:
+            found = pred
+        if found is None or not self._size_consistent(found.polygon):
+            return False
+        polygon, score = found.polygon, found.score
         mask = geometry.polygon_mask(polygon, p.gray.shape) & tissue_of_this_frame()
         pts = corner_points(p.gray, mask, self.config.max_trackers)
         if len(pts) < max(self.config.min_trackers, self.config.min_homography_points):
@@ -586,6 +600,32 @@ class Tracker:
         self._reinit_count += 1
         self.scene_recoveries += 1
         return True
+
+    def _placed_by_surgeon(self, pred, p: Processed):
+        """The surgeon's template aligned where the scene's motion puts the AC (``pred``), when at
+        least scene_deformed_min_score of its blocks match there (instruments left out); None
+        otherwise, and on the frames _worth_aligning skips. For an AC lost after it had been re-found:
+        its own look carries that re-find's error, the drawing's does not, so the AC claimed is one
+        re-find from the drawing, as a template re-initialization's, but found as soon as it is
+        back in view instead of when a whole-frame re-initialization next completes."""
+        cfg, surgeon = self.config, self._reanchor_template()
+        if surgeon is None or cfg.scene_deformed_every <= 0 or not pred.plausible:
+            return None
+        # the first frame the AC is back (half in view, a plausible warp) and every
+        # scene_deformed_every-th after: an alignment costs 7-24 ms of the tracking thread
+        self._surgeon_tries += 1
+        if (self._surgeon_tries - 1) % cfg.scene_deformed_every:
+            return None
+        covering = self._instruments(p, covering=True)
+        if covering is not None and covered_fraction(covering, pred.polygon) > cfg.scene_deformed_max_covered:
+            return None
+        guess = outline_correspondence(surgeon.polygon, pred.polygon)
+        if guess is None:
+            return None
+        found, _ = place_checked(surgeon.patch, surgeon.polygon, guess[2], p, cfg, covering)
+        if found is None or found.score < cfg.scene_deformed_min_score:
+            return None
+        return found
 
     def _worth_aligning(self, pred, p: Processed) -> bool:
         """Whether to align the AC where the scene's homography puts it although it failed the

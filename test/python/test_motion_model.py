@@ -185,3 +185,63 @@ def test_motion_model_parameter_is_checked_and_thesis_keeps_the_homography():
         TrackerConfig(deform_max_residual=0.0)
     assert THESIS_OVERRIDES["motion_model"] == "homography"
     assert TrackerConfig.preset("thesis").motion_model == "homography"
+
+
+REAL1_FRAME210 = Path(__file__).resolve().parent / "data" / "real1_frame210_trackers.json"
+
+
+def test_the_frame_befores_homography_keeps_ransac_from_jumping_to_another_subset():
+    """Real trackers (real1 frame 210, data/real1_frame210_trackers.json): they moved 0.2 px from
+    the frame before, yet RANSAC's homography fits a smaller, projective subset, and the
+    deformable fit on it claimed the AC at 1.3x its area (J 0.90 -> 0.67). With the frame
+    before's homography as a competing prior the AC keeps its size."""
+    import json
+    d = json.loads(REAL1_FRAME210.read_text())
+    ref, before, cur = (np.array(d[k], np.float32) for k in ("ref_points", "points_before", "points"))
+    poly, previous = np.array(d["ref_polygon"]), np.array(d["previous_h"])
+    assert np.median(np.linalg.norm(cur - before, axis=1)) < 0.5  # the tissue hardly moved
+    cfg = TrackerConfig()
+    assert cfg.ransac_keep_previous
+    area_before = geometry.polygon_area(motion_model.fit(ref, before, cfg).move_polygon(poly))
+
+    def area_ratio(config, prior):
+        m = motion_model.fit(ref, cur, config, previous=prior)
+        return geometry.polygon_area(m.move_polygon(poly)) / area_before
+
+    without = area_ratio(cfg.replace(ransac_keep_previous=False), previous)
+    assert without > 1.2, f"RANSAC alone gives {without:.2f}x here: the fixture no longer shows the jump"
+    assert area_ratio(cfg, None) == pytest.approx(without)  # no previous homography: RANSAC's
+    assert area_ratio(cfg, previous) == pytest.approx(1.0, abs=0.03)
+
+
+def test_the_better_prior_is_the_one_more_trackers_agree_with():
+    ref = _grid()
+    h_true = np.array([[1.02, 0.05, 3.0], [-0.04, 0.98, -2.0], [1e-5, 2e-5, 1.0]])
+    cur = geometry.transform_points(h_true, ref).astype(np.float32)
+    cur[:40] += 30.0  # a locally rigid part of 40 trackers that moved elsewhere
+    h_part = np.array([[1.02, 0.05, 33.0], [-0.04, 0.98, 28.0], [1e-5, 2e-5, 1.0]])
+    part = np.zeros(len(ref), bool)
+    part[:40] = True
+    # RANSAC settled on the smaller part: the previous frame's motion, which more agree with, wins
+    h, inliers = motion_model.better_prior(ref, cur, h_part, part, h_true, 6.0)
+    np.testing.assert_array_equal(h, h_true)
+    assert inliers.sum() == len(ref) - 40 and not inliers[:40].any()
+    # RANSAC's has more: it stays; so it does when the previous one is not a homography
+    h, inliers = motion_model.better_prior(ref, cur, h_true, ~part, h_part, 6.0)
+    np.testing.assert_array_equal(h, h_true)
+    for bad in (np.full((3, 3), np.nan), np.eye(2)):
+        h, inliers = motion_model.better_prior(ref, cur, h_part, part, bad, 6.0)
+        np.testing.assert_array_equal(h, h_part)
+        np.testing.assert_array_equal(inliers, part)
+
+
+def test_thesis_mode_keeps_ransacs_homography_alone():
+    assert THESIS_OVERRIDES["ransac_keep_previous"] is False
+    ref = _grid()
+    cur = ref + np.float32([2.0, -1.0])
+    cfg = TrackerConfig.preset("thesis")
+    cv2.setRNGSeed(1)
+    m = motion_model.fit(ref, cur, cfg, previous=np.diag([1.5, 1.5, 1.0]))
+    cv2.setRNGSeed(1)
+    h, _ = cv2.findHomography(ref, cur, cv2.RANSAC, cfg.ransac_threshold)
+    np.testing.assert_array_equal(m.h, h)
