@@ -604,10 +604,12 @@ class Tracker:
     def _placed_by_surgeon(self, pred, p: Processed):
         """The surgeon's template aligned where the scene's motion puts the AC (``pred``), when at
         least scene_deformed_min_score of its blocks match there (instruments left out); None
-        otherwise, and on the frames _worth_aligning skips. For an AC lost after it had been re-found:
-        its own look carries that re-find's error, the drawing's does not, so the AC claimed is one
-        re-find from the drawing, as a template re-initialization's, but found as soon as it is
-        back in view instead of when a whole-frame re-initialization next completes."""
+        otherwise, and on the frames it skips (it aligns on the first plausible guess and every
+        scene_deformed_every-th after, if instruments cover at most scene_deformed_max_covered of
+        it). For an AC lost after it had been re-found: its own look carries that re-find's
+        error, the drawing's does not, so the AC claimed is one re-find from the drawing, as a
+        template re-initialization's, but found as soon as it is back in view instead of when a
+        whole-frame re-initialization next completes."""
         cfg, surgeon = self.config, self._reanchor_template()
         if surgeon is None or cfg.scene_deformed_every <= 0 or not pred.plausible:
             return None
