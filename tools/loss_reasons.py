@@ -11,8 +11,8 @@ of the AC, phase, Jaccard against the truth ("-" when nothing is claimed or ther
 on the frame a tracking step failed, its reason (``Tracker.last_failure``); on the frame the AC is
 claimed again after a loss, how ("by the scene": the scene's motion, ``Tracker.scene_recoveries``;
 "by templates": a re-initialization; "once checked": a re-found AC held while instruments
-covered it, ``refind_hold_covered``, claimed once its re-anchoring came back), the reliability index it was claimed with and its re-finds
-from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0); the
+covered it, ``refind_hold_covered``, claimed once its re-anchoring came back), the reliability
+index it was claimed with and its re-finds from the drawing (``refind_hops``). Then the mean Jaccard while visible (unclaimed frames 0); the
 share of the frames with an instrument over less than half of the AC in which it is claimed (as
 ``softtrack suite`` counts it); the count of each reason; the count of re-claims by how and
 whether they were right (a re-claim below ``--bad`` is wrong); the spans of frames claimed below

@@ -471,9 +471,9 @@ class Tracker:
         first_of_refound = tr.hops > 0 and self._reanchor_asked != tr.lineage
         if tr.frames % cfg.reanchor_interval and not first_of_refound:
             return
-        covering = self._instruments(p, covering=True)
-        if covering is not None and covered_fraction(covering, tr.polygon) > cfg.reanchor_max_covered:
+        if self._covered(p, tr.polygon) > cfg.reanchor_max_covered:
             return
+        covering = self._instruments(p, covering=True)
         self._reanchor_asked = tr.lineage
         # a track 0 re-finds from the drawing is the surgeon's own: its motion is from the drawing's frame
         worker.submit_reanchor(self._frame, p, surgeon, tr.polygon.copy(), tr.motion, tr.lineage, covering,
@@ -525,8 +525,7 @@ class Tracker:
         cfg, tr = self.config, self._track
         if cfg.refind_hold_covered >= 1 or tr is None or tr.hops == 0 or self._reanchor_template() is None:
             return
-        covering = self._instruments(p, covering=True)
-        covered = 0.0 if covering is None else covered_fraction(covering, tr.polygon)
+        covered = self._covered(p, tr.polygon)
         if covered > cfg.refind_hold_covered:
             self._held, self.held_covered = tr.lineage, covered
 
@@ -618,13 +617,13 @@ class Tracker:
         self._surgeon_tries += 1
         if (self._surgeon_tries - 1) % cfg.scene_deformed_every:
             return None
-        covering = self._instruments(p, covering=True)
-        if covering is not None and covered_fraction(covering, pred.polygon) > cfg.scene_deformed_max_covered:
+        if self._covered(p, pred.polygon) > cfg.scene_deformed_max_covered:
             return None
         guess = outline_correspondence(surgeon.polygon, pred.polygon)
         if guess is None:
             return None
-        found, _ = place_checked(surgeon.patch, surgeon.polygon, guess[2], p, cfg, covering)
+        found, _ = place_checked(surgeon.patch, surgeon.polygon, guess[2], p, cfg,
+                                 self._instruments(p, covering=True))
         if found is None or found.score < cfg.scene_deformed_min_score:
             return None
         return found
@@ -640,8 +639,7 @@ class Tracker:
         if cfg.scene_deformed_every <= 0 or not pred.plausible or not self._scene.unseen or \
                 (self._scene.predictions - 1) % cfg.scene_deformed_every:
             return False
-        covering = self._instruments(p, covering=True)
-        return covering is None or covered_fraction(covering, pred.polygon) <= cfg.scene_deformed_max_covered
+        return self._covered(p, pred.polygon) <= cfg.scene_deformed_max_covered
 
     # ------------------------------------------------------------------------ shared parts
     def _instruments(self, p: Processed, covering: bool = False) -> Optional[np.ndarray]:
@@ -685,6 +683,12 @@ class Tracker:
         if masks is not None:
             self._instrument_masks.append((p, masks))
         return p, None if seen is None else seen.result()
+
+    def _covered(self, p: Processed, polygon: np.ndarray) -> float:
+        """The share of ``polygon`` the instruments cover in ``p`` (the mask that covers trackers);
+        0 when instrument_masking is off."""
+        covering = self._instruments(p, covering=True)
+        return 0.0 if covering is None else covered_fraction(covering, polygon)
 
     def _occluded_fraction(self, tr: Track) -> Optional[float]:
         """The share of ``tr``'s AC the instruments cover in the current frame (``self._prev`` once

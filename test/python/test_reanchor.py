@@ -256,10 +256,10 @@ def under_the_irrigator(seq, k):
 
 
 def track_refound_under_the_irrigator(seq, **overrides):
-    """The realtime tracker, paced at 25 fps, on ``seq`` (blackout_then_uncovered) with a real irrigator (tools frame 0005, cut out with its
-    mask) over the right part of the AC from before the black-out until frame IRRIGATOR_UNTIL:
-    the AC is re-found while the instrument covers about a fifth of it. Per frame: (result,
-    Jaccard or None, whether the tracker held its AC)."""
+    """The realtime tracker, paced at 25 fps, on ``seq`` (blackout_then_uncovered) with a real
+    irrigator (tools frame 0005, cut out with its mask) over the right part of the AC from before
+    the black-out until frame IRRIGATOR_UNTIL: the AC is re-found while the instrument covers
+    about a fifth of it. Per frame: (result, Jaccard or None, whether the tracker held its AC)."""
     tr = Tracker(TrackerConfig.preset("realtime", **overrides))
     tr.init(seq.frames[0], seq.polygon)
     out, start = [], time.perf_counter()

@@ -21,9 +21,6 @@ from softtrack.config import TrackerConfig
 from softtrack.sim import realwarp
 from softtrack.tracker import Tracker
 
-FIRST = 0
-
-
 @pytest.fixture(scope="module")
 def real2():
     """real2's 300 frames as (image, truth), and the polygon the surgeon draws on frame 0."""
@@ -44,7 +41,7 @@ def track(scene, **overrides):
             r = tr.init(image, drawn) if k == 0 else tr.update(image)
             j = None if r.polygon is None or truth.polygon is None else \
                 geometry.polygon_jaccard(np.asarray(r.polygon), truth.polygon)
-            out.append((FIRST + k, r, j, tr.scene_recoveries))
+            out.append((k, r, j, tr.scene_recoveries))
     finally:
         tr.close()
     return out
@@ -58,7 +55,7 @@ def back_in_view(frames):
         share = 0.0 if truth.polygon is None else geometry.in_view_fraction(truth.polygon, (w, h))
         gone = gone or (truth.visibility == "OFV")
         if gone and share >= 0.5:
-            return FIRST + k
+            return k
     raise AssertionError("the AC does not leave the view and come back in these frames")
 
 
