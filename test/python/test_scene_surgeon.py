@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -20,6 +21,7 @@ from softtrack import geometry
 from softtrack.config import TrackerConfig
 from softtrack.sim import realwarp
 from softtrack.tracker import Tracker
+from conftest import track_scene, write_scene
 
 @pytest.fixture(scope="module")
 def real2():
@@ -89,3 +91,19 @@ def test_a_refound_ac_back_in_view_is_claimed_where_the_surgeons_template_aligns
 def test_the_check_is_a_realtime_parameter_the_thesis_has_no_scene_follower_for():
     assert TrackerConfig().scene_surgeon_check
     assert not TrackerConfig.preset("thesis").scene_recovery
+
+
+def test_softtrack_track_claims_the_refound_ac_back_in_view_only_on_the_tissue(tmp_path):
+    """The same scene through `softtrack track` as a user runs it (a folder, fed at 25 fps, no
+    hidden options): no frame of the JSONL is claimed below J 0.7, and the AC back in view is
+    claimed within 3 frames of being half in view, at J >= 0.85."""
+    scene = write_scene("real2", 300, tmp_path)
+    truths = scene[1]
+    h, w = cv2.imread(str(tmp_path / "frames" / "000000.png")).shape[:2]
+    half = back_in_view([(np.zeros((h, w)), t) for t in truths])
+    jaccards = track_scene(scene)
+    claimed = [j for j in jaccards if j is not None]
+    assert claimed and min(claimed) >= 0.7, f"an AC claimed at J {min(claimed):.3f}"
+    again = next(k for k in range(half, len(jaccards)) if jaccards[k] is not None)
+    assert again <= half + 3, f"claimed again on frame {again}, {again - half} frames after half of it was back"
+    assert jaccards[again] >= 0.85, f"claimed again at J {jaccards[again]:.3f}"
