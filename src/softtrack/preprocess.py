@@ -52,7 +52,10 @@ def resize(frame: np.ndarray, scale: float) -> np.ndarray:
 def clahe_lab(bgr: np.ndarray, clip: float, tiles: int) -> np.ndarray:
     """CLAHE on the L channel of Lab: local contrast without shifting the tissue's colours."""
     lab = cv2.cvtColor(bgr, cv2.COLOR_BGR2LAB)
-    lab[:, :, 0] = _clahe(clip, tiles).apply(lab[:, :, 0])
+    # the channel copied out and back, not the strided view lab[:, :, 0] (CLAHE alone took 0.99 ms
+    # on the view, 0.43 on a copy): the same pixels; equalized_gray 3.57 -> 3.19 ms at 640x360
+    # (medians of 30 interleaved rounds, 2-core VM, 25 Dec 2026)
+    cv2.insertChannel(_clahe(clip, tiles).apply(cv2.extractChannel(lab, 0)), lab, 0)
     return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
 
 
@@ -65,14 +68,14 @@ def equalized_gray(bgr: np.ndarray, config: TrackerConfig) -> np.ndarray:
         if bgr.ndim == 2:
             img = bgr
         elif config.enhance_on == "lightness":  # Lab's L, as the thesis's CLAHE sees it
-            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2LAB)[:, :, 0]
+            img = cv2.extractChannel(cv2.cvtColor(bgr, cv2.COLOR_BGR2LAB), 0)
         else:
             img = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
         img = _clahe(config.clahe_clip_limit, config.clahe_tiles).apply(img)
         img = cv2.GaussianBlur(cv2.LUT(img, _gamma_lut(config.gamma)), (k, k), 0)
         return cv2.equalizeHist(img)
     img = clahe_lab(bgr, config.clahe_clip_limit, config.clahe_tiles)
-    img = cv2.LUT(img, _gamma_lut(config.gamma))
+    img = cv2.LUT(img, _gamma_lut(config.gamma), dst=img)  # in place: clahe_lab's own copy
     img = cv2.GaussianBlur(img, (k, k), 0)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     return cv2.equalizeHist(gray)

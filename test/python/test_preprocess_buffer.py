@@ -5,7 +5,7 @@ import pytest
 from softtrack.config import TrackerConfig
 from softtrack.features import FeatureSet, detect, make_detector
 from softtrack.model_buffer import ModelBuffer, make_template
-from softtrack.preprocess import enhanced_edges, preprocess
+from softtrack.preprocess import clahe_lab, enhanced_edges, equalized_gray, preprocess
 from softtrack.synthetic import tissue_image
 
 CFG = TrackerConfig()
@@ -35,6 +35,22 @@ def test_gray_enhancement_is_close_to_the_thesis_colour_enhancement():
         assert np.median(np.abs(thesis - fast)) < 10
     with pytest.raises(ValueError, match="enhance_on"):
         TrackerConfig(enhance_on="lab").validate()
+
+
+def test_colour_enhancement_is_the_textbook_sequence_pixel_for_pixel():
+    """clahe_lab and equalized_gray copy Lab's L out and back and apply the gamma in place (for
+    speed): on a real frame, the same pixels as CLAHE on the strided channel view, then gamma,
+    blur, gray and equalization each into a new image."""
+    color = cv2.resize(tissue_image(), None, fx=CFG.scale, fy=CFG.scale, interpolation=cv2.INTER_AREA)
+    lab = cv2.cvtColor(color, cv2.COLOR_BGR2LAB)
+    lab[:, :, 0] = cv2.createCLAHE(CFG.clahe_clip_limit, (CFG.clahe_tiles,) * 2).apply(lab[:, :, 0])
+    textbook = cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
+    assert np.array_equal(clahe_lab(color, CFG.clahe_clip_limit, CFG.clahe_tiles), textbook)
+    lut = np.clip(((np.arange(256) / 255.0) ** CFG.gamma) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    blurred = cv2.GaussianBlur(cv2.LUT(textbook, lut), (CFG.gaussian_ksize,) * 2, 0)
+    expected = cv2.equalizeHist(cv2.cvtColor(blurred, cv2.COLOR_BGR2GRAY))
+    assert np.array_equal(equalized_gray(color, CFG), expected)
+    assert not np.array_equal(equalized_gray(color, CFG.replace(gamma=1.0)), expected)
 
 
 def test_canny_thresholds_are_relative_to_the_strongest_gradient():
