@@ -226,6 +226,18 @@ class TrackerConfig:
     #: near, cost exp5 0.03 of J and exp2 up to 48 frames below 0.7.
     occlusion_prior_radius: float = 0.15
     occlusion_prior_grid: int = 6
+    #: an occluded tracker coming back from under an instrument is placed by the rigid prior and,
+    #: when this is > 0, then looked for by its look in the track's reference frame
+    #: (softtrack.track.reacquire: LK from that frame's image, from the prior's guess) and kept
+    #: where it is found when the backward pass lands within this many px of where it started (0:
+    #: the prior's guess alone, as the thesis would, had it instrument masking). Measured, not
+    #: adopted (tools/tracker_errors.py and tools/loss_reasons.py --fps 25, 25 Dec 2026;
+    #: docs/results.md, "Trackers back from under the instrument"): 1.0 put real1's trackers back
+    #: at frame 110 at 0.88 px from their tissue (median; 3.08 by the prior alone), but mean J
+    #: while visible went 0.880 -> 0.874 on real1 (the re-anchoring, which had redrawn the outline
+    #: onto the prior's error, no longer did), real2 0.883 -> 0.885, held-out real3 0.859 -> 0.862,
+    #: real4 0.868 -> 0.869; no frame claimed below J 0.7 either way.
+    uncover_fb_threshold: float = 0.0
     #: tissue of the AC without trackers (softtrack.track.fill_empty; thesis: never filled): in
     #: the first fill_empty_frames frames of a track, where an anchor of that grid is seen (in view,
     #: no instrument over it) and no live tracker is within this share of the AC's size, new corner
@@ -467,8 +479,16 @@ class TrackerConfig:
     #: re-claimed ACs that had drifted there before the loss (real1 44-106 frames). As adopted,
     #: real1 0-4 frames in 5 of 6 runs, real2 0. Held-out real3 is re-claimed on the first frame
     #: after its black-out instead of 19 frames later (mean J 0.776 -> 0.825-0.830, three runs),
-    #: real4 unchanged. Every third frame bounds the cost: one alignment is 7-24 ms at 640x512.
-    scene_deformed_every: int = 3
+    #: real4 unchanged. Every third frame then bounded the cost: one alignment is 7-24 ms at
+    #: 640x512. 3 -> 1 (25 Dec 2026, tools/loss_reasons.py --fps 25, two runs each): the AC back in
+    #: view after leaving it is claimed one frame after it is half in view, not three (real2
+    #: 0.878/0.878 -> 0.883/0.883, real1 0.875/0.878 -> 0.876/0.876, held-out real3 0.859 and real4
+    #: 0.868 unchanged; no frame claimed below J 0.7); simulator exp2 0.912 -> 0.916, exp5 0.904 ->
+    #: 0.913, exp1/3/4 unchanged (one run). The alignments run only on frames without a claimed
+    #: AC: softtrack bench's median and p99 did not move (11.8/17.3 and 11.3/14.6 ms); on real1
+    #: (1280x1024, softtrack track, one run each) its frames without a claimed AC took median 17.8
+    #: -> 21.7 ms, max 60 -> 68 ms (the background re-initialization shares the 2 cores then).
+    scene_deformed_every: int = 1
     #: realtime: when the lost AC had itself been re-found (so that claiming it where the scene's
     #: motion and its own look put it would exceed max_refind_hops), the scene is still followed,
     #: but only as a first guess for the surgeon's template: aligned there (place_checked, on the
@@ -687,6 +707,8 @@ class TrackerConfig:
         if not (self.surround_width >= 0 and self.surround_trackers >= 0):
             raise ValueError("need surround_width >= 0 and surround_trackers >= 0, not "
                              f"{self.surround_width} and {self.surround_trackers}")
+        if not self.uncover_fb_threshold >= 0:
+            raise ValueError(f"uncover_fb_threshold must be >= 0, not {self.uncover_fb_threshold}")
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):
             raise ValueError("need occlusion_prior_radius >= 0 and occlusion_prior_grid >= 2, not "
                              f"{self.occlusion_prior_radius} and {self.occlusion_prior_grid}")

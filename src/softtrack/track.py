@@ -63,6 +63,9 @@ class Track:
     #: the reference frame's processed gray image around the AC (None: made without the frame):
     #: what the appearance check compares the AC with
     ref_patch: Optional[Patch] = None
+    #: the reference frame's whole processed gray image (None: made without the frame): where an
+    #: occluded tracker coming back is looked for (uncover)
+    ref_gray: Optional[np.ndarray] = None
     frames: int = 0  #: frames tracked since the track started
     #: the last appearance check's result (None before one); failed checks in a row
     appearance: Optional[appearance.Agreement] = None
@@ -90,7 +93,7 @@ def start_track(points: np.ndarray, polygon: np.ndarray, reliability: float, max
     patch = None if gray is None else crop_patch(gray, np.asarray(polygon, np.float64), window, instruments)
     return Track(ref_points=pts.copy(), ref_polygon=polygon.copy(), points=pts.copy(), n_started=len(pts),
                  ref_anchor=pts.mean(axis=0), polygon=polygon.copy(), reliability=reliability, hops=hops,
-                 ref_patch=patch)
+                 ref_patch=patch, ref_gray=gray)
 
 
 def surround_points(p: Processed, polygon: np.ndarray, config: TrackerConfig,
@@ -141,6 +144,14 @@ def lk_params(config: TrackerConfig) -> Tuple[dict, dict]:
                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                     criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
     return forward, backward
+
+
+def reacquire_params(config: TrackerConfig) -> dict:
+    """The Lucas-Kanade parameters of reacquire: from a guess a few px off, against a frame far
+    from the reference one, so a shallow pyramid and more iterations than frame-to-frame."""
+    return dict(winSize=(config.lk_window, config.lk_window), maxLevel=min(1, config.lk_levels - 1),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
 
 
 # ------------------------------------------------------------------------------------ stages
@@ -319,13 +330,17 @@ def looks_as_found(tr: Track, motion, p: Processed, instruments: Optional[np.nda
     return tr.failed_checks < config.track_check_patience
 
 
-def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int], margin: float) -> None:
+def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int], margin: float,
+            gray: Optional[np.ndarray] = None, lk: Optional[dict] = None, fb_threshold: float = 0.0) -> None:
     """Brings back the occluded trackers the instruments no longer cover, where the motion of
-    the seen ones (``to_current``: reference frame -> this frame) puts them: as a replenished
-    tracker, placed by the fitted motion. Those it puts outside the view have left it (no longer
-    started)."""
+    the seen ones (``to_current``: reference frame -> this frame) puts them, as a replenished
+    tracker. With ``fb_threshold`` > 0 each is then looked for by its look in the track's
+    reference frame (reacquire, into this frame's ``gray`` with the LK parameters ``lk``) and kept
+    where it is found. Those the motion puts outside the view have left it (no longer started)."""
     pos = to_current(tr.hidden_ref).astype(np.float32)
     back = in_view(pos, size, margin) & ~on_mask(instruments, pos)
+    if back.any() and fb_threshold > 0 and gray is not None and tr.ref_gray is not None:
+        pos[back] = reacquire(tr.ref_gray, gray, tr.hidden_ref[back], pos[back], lk, fb_threshold)
     gone = ~in_view(pos, size)
     if back.any():
         tr.points = np.vstack([tr.points, pos[back]])
@@ -333,6 +348,24 @@ def uncover(tr: Track, to_current, instruments: np.ndarray, size: Tuple[int, int
         tr.ref_anchor = tr.ref_points.mean(axis=0)
     tr.n_started -= int((gone & ~back).sum())
     tr.hidden_ref = tr.hidden_ref[~back & ~gone]
+
+
+def reacquire(ref_gray: np.ndarray, gray: np.ndarray, ref_points: np.ndarray, guess: np.ndarray,
+              lk: dict, fb_threshold: float) -> np.ndarray:
+    """(N, 2) float32: where the tissue at ``ref_points`` of ``ref_gray`` (the track's reference
+    frame) is in ``gray``, by Lucas-Kanade from ``guess``; ``guess`` itself for a point whose
+    backward pass does not land within ``fb_threshold`` px of where it started. A motion model
+    places a tracker that was occluded only as well as it knows the tissue that no tracker saw:
+    on real1, just after the irrigator left it (frame 110, tools/tracker_errors.py), the live
+    trackers were 3.08 px from their tissue (median; p90 9.07) with those coming back placed by the
+    rigid prior, 0.88 px (p90 3.70) with them found again."""
+    start = np.asarray(ref_points, np.float32).reshape(-1, 1, 2)
+    found = np.asarray(guess, np.float32).reshape(-1, 1, 2).copy()  # LK writes into it
+    found, status, _ = cv2.calcOpticalFlowPyrLK(ref_gray, gray, start, found, **lk)
+    back, status_back, _ = cv2.calcOpticalFlowPyrLK(gray, ref_gray, found, start.copy(), **lk)
+    ok = (status.reshape(-1) == 1) & (status_back.reshape(-1) == 1) & \
+        (np.linalg.norm(back.reshape(-1, 2) - start.reshape(-1, 2), axis=1) < fb_threshold)
+    return np.where(ok[:, None], found.reshape(-1, 2), np.asarray(guess, np.float32).reshape(-1, 2))
 
 
 def replenish(tr: Track, p: Processed, motion, config: TrackerConfig,
@@ -430,8 +463,10 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     if tr.anchors_ref is not None and len(tr.anchors_ref):
         tr.anchors = motion.apply(tr.anchors_ref).astype(np.float32)  # the prior's next "last"
     if len(tr.hidden_ref):
-        # placed by the rigid prior: a deformable field extrapolates badly where no tracker was
-        uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0)
+        # placed by the rigid prior (a deformable field extrapolates badly where no tracker was),
+        # then looked for by their look in the reference frame
+        uncover(tr, lambda q: geometry.transform_points(motion.h, q), here, p.size, config.lk_window / 2.0,
+                p.gray, reacquire_params(config), config.uncover_fb_threshold)
     if config.replenish_fraction > 0 and live < config.replenish_fraction * tr.n_started:
         replenish(tr, p, motion, config, here)
     fill_empty(tr, p, motion, config, here, covering)

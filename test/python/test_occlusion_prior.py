@@ -177,3 +177,27 @@ def test_filling_is_realtime_only_and_checked():
     for bad in ({"fill_empty_radius": -1.0}, {"fill_empty_frames": -1}):
         with pytest.raises(ValueError, match="fill_empty"):
             TrackerConfig(**bad)
+
+
+def test_a_tracker_back_from_under_an_instrument_is_found_by_its_look_in_the_reference_frame():
+    """softtrack.track.reacquire (uncover_fb_threshold > 0): on a real frame moved by a known
+    rotation and pan, trackers guessed 4 px off their tissue are found again within 0.3 px; a
+    guess whose backward pass does not come back (a blank reference) is kept as it was."""
+    import cv2
+
+    cfg = TrackerConfig(uncover_fb_threshold=1.0)
+    ref_gray = preprocess(tissue_image(), cfg).gray
+    h, w = ref_gray.shape
+    warp = cv2.getRotationMatrix2D((w / 2, h / 2), 2.0, 1.0)
+    warp[:, 2] += (5.3, -3.1)
+    gray = cv2.warpAffine(ref_gray, warp, (w, h), flags=cv2.INTER_LINEAR)
+    ref = cv2.goodFeaturesToTrack(ref_gray[60:-60, 60:-60], 60, 0.01, 8).reshape(-1, 2) + 60
+    true = ref @ warp[:, :2].T + warp[:, 2]
+    guess = (true + (3.0, -2.6)).astype(np.float32)
+    lk = track.reacquire_params(cfg)
+    found = track.reacquire(ref_gray, gray, ref, guess, lk, cfg.uncover_fb_threshold)
+    err = np.linalg.norm(found - true, axis=1)
+    assert np.mean(err < 0.3) >= 0.9 and np.linalg.norm(guess - true, axis=1).min() > 3.9, np.sort(err)
+    blank = np.full_like(ref_gray, 128)
+    assert np.array_equal(track.reacquire(blank, gray, ref, guess, lk, 1.0), guess)
+    assert TrackerConfig().uncover_fb_threshold == 0.0  # measured, not adopted (config.py)

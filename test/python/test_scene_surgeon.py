@@ -81,7 +81,9 @@ def test_a_refound_ac_back_in_view_is_claimed_where_the_surgeons_template_aligns
     assert by_scene, f"claimed again on frame {f} by a re-initialization, not where the scene put it"
     assert r.refind_hops == 1, "not placed from the drawing's template"
     assert j >= 0.85, f"claimed again at J {j:.3f}"
-    assert f <= half + 3, f"claimed again on frame {f}, {f - half} frames after half of it was back in view"
+    # aligned on every frame the guess is half in view (scene_deformed_every 1): every third
+    # frame claimed it 3 frames after it was half in view
+    assert f <= half + 2, f"claimed again on frame {f}, {f - half} frames after half of it was back in view"
 
     off = track(real2, scene_surgeon_check=False)
     f_off, _, _, by_scene_off = reclaim_after(off, lost_at)
@@ -96,7 +98,7 @@ def test_the_check_is_a_realtime_parameter_the_thesis_has_no_scene_follower_for(
 def test_softtrack_track_claims_the_refound_ac_back_in_view_only_on_the_tissue(tmp_path):
     """The same scene through `softtrack track` as a user runs it (a folder, fed at 25 fps, no
     hidden options): no frame of the JSONL is claimed below J 0.7, and the AC back in view is
-    claimed within 3 frames of being half in view, at J >= 0.85."""
+    claimed within 2 frames of being half in view, at J >= 0.85."""
     scene = write_scene("real2", 300, tmp_path)
     truths = scene[1]
     h, w = cv2.imread(str(tmp_path / "frames" / "000000.png")).shape[:2]
@@ -105,5 +107,5 @@ def test_softtrack_track_claims_the_refound_ac_back_in_view_only_on_the_tissue(t
     claimed = [j for j in jaccards if j is not None]
     assert claimed and min(claimed) >= 0.7, f"an AC claimed at J {min(claimed):.3f}"
     again = next(k for k in range(half, len(jaccards)) if jaccards[k] is not None)
-    assert again <= half + 3, f"claimed again on frame {again}, {again - half} frames after half of it was back"
+    assert again <= half + 2, f"claimed again on frame {again}, {again - half} frames after half of it was back"
     assert jaccards[again] >= 0.85, f"claimed again at J {jaccards[again]:.3f}"
