@@ -48,6 +48,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "track_horizon_distance": 0.0,
     "refind_hold_covered": 1.0,
     "ransac_keep_previous": False,
+    "instrument_jump_threshold": 0.0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -165,6 +166,21 @@ class TrackerConfig:
     #: margin here gave mean J while visible 0.49 and the AC claimed in 63 % of the in-view frames
     #: with the instrument under half of it; 0.04: 0.76 and 90 %; no masking: 0.65 and 86 %
     instrument_cover_margin: float = 0.04
+    #: a tracker LK followed that an instrument was within an LK window of (in this frame or the
+    #: last) is occluded, not followed, when its move from the last frame departs by more than this
+    #: many px from the frame-to-frame homography of the trackers seen (RANSAC at this threshold):
+    #: the instrument's edge dragged its window (softtrack.instruments.dragged_trackers; 0 = off;
+    #: thesis: no instrument masking). Tissue deforms little from one frame to the next; the
+    #: tracker's move since the reference frame may depart from one homography by much more. Chosen
+    #: with tools/tracker_errors.py and tools/loss_reasons.py --fps 25 (25 Dec 2026; docs/results.md,
+    #: "Trackers dragged by the instrument's edge"): on real4, used to find the failure, trackers 35-48
+    #: px off their tissue voted on the motion under the irrigator (at most 9 px with 2); the
+    #: trackers set aside were 4.4-4.7 px off (median) on real1, real3 and real4. Mean J while
+    #: visible (two runs each, identical) tuning real1 0.880 -> 0.875, real2 0.883 (unchanged),
+    #: held-out real3 0.859 -> 0.870, real4 0.868 -> 0.887; simulator exp2 0.918 -> 0.920, exp3
+    #: 0.763 -> 0.773, exp5 0.907 -> 0.908, exp1 0.974 (unchanged), exp4 0.934 -> 0.927 (one run);
+    #: no frame claimed below J 0.7. 3 px: real4 0.861.
+    instrument_jump_threshold: float = 2.0
     #: both margins above are at most this share of the AC's size (sqrt of the drawn AC's area;
     #: 0 = no cap): a share of the frame can be most of a small AC, and an instrument at its edge
     #: then leaves it too few trackers (real2-4: AC 47 px, margins 16/23 px at 320x256). Not the
@@ -707,6 +723,8 @@ class TrackerConfig:
         if not (self.surround_width >= 0 and self.surround_trackers >= 0):
             raise ValueError("need surround_width >= 0 and surround_trackers >= 0, not "
                              f"{self.surround_width} and {self.surround_trackers}")
+        if not self.instrument_jump_threshold >= 0:
+            raise ValueError(f"instrument_jump_threshold must be >= 0, not {self.instrument_jump_threshold}")
         if not self.uncover_fb_threshold >= 0:
             raise ValueError(f"uncover_fb_threshold must be >= 0, not {self.uncover_fb_threshold}")
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):

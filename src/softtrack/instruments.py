@@ -176,3 +176,28 @@ def covered_trackers(instruments: np.ndarray, near: np.ndarray, before: np.ndarr
         reach = cv2.dilate(near, np.ones((window, window), np.uint8))
         covered[lost] = on_mask(reach, np.asarray(before).reshape(-1, 2)[lost])
     return covered
+
+
+def dragged_trackers(near: np.ndarray, before: np.ndarray, after: np.ndarray, seen: np.ndarray,
+                     window: int, threshold: float, min_points: int = 8) -> np.ndarray:
+    """Which of the ``seen`` trackers (followed, not covered) an instrument's edge dragged: one
+    whose ``window`` x ``window`` px LK window at its place ``before`` reaches ``near`` (where
+    instruments are in this frame or were in the one before) and whose move to ``after`` departs
+    by more than ``threshold`` px from the homography that RANSAC, at that threshold, fits to the
+    moves of all the seen ones. From one frame to the next tissue moves almost as one homography;
+    an instrument sliding through a window pulls LK along with it, and the tracker then follows
+    the instrument's edge (on real4 up to 48 px from its tissue) while its neighbours, dragged the
+    same way, agree with it. None when fewer than ``min_points`` are seen or ``threshold`` is 0."""
+    seen = np.asarray(seen, bool)
+    dragged = np.zeros(len(seen), bool)
+    if threshold <= 0 or seen.sum() < max(min_points, 4):
+        return dragged
+    before = np.asarray(before, np.float32).reshape(-1, 2)
+    after = np.asarray(after, np.float32).reshape(-1, 2)
+    h, _ = cv2.findHomography(before[seen], after[seen], cv2.RANSAC, threshold)
+    if h is None:
+        return dragged
+    with np.errstate(all="ignore"):  # a point sent to infinity departs by more than any threshold
+        departs = ~(np.linalg.norm(geometry.transform_points(h, before) - after, axis=1) <= threshold)
+    reach = cv2.dilate(near, np.ones((window, window), np.uint8))
+    return seen & departs & on_mask(reach, before)

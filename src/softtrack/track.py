@@ -31,7 +31,7 @@ import numpy as np
 from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
-from softtrack.instruments import covered_trackers, grow, instrument_mask, on_mask, tissue_mask
+from softtrack.instruments import covered_trackers, dragged_trackers, grow, instrument_mask, on_mask, tissue_mask
 from softtrack.model_buffer import Patch, crop_patch
 from softtrack.preprocess import Processed
 
@@ -441,6 +441,8 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         near = cv2.bitwise_or(here, instruments(prev))
         covering = instruments(p, covering=True)
         covered = covered_trackers(covering, near, tr.points, nxt, alive, config.lk_window)
+        covered |= dragged_trackers(near, tr.points, nxt, alive & ~covered, config.lk_window,
+                                    config.instrument_jump_threshold, config.min_homography_points)
         nxt, alive = set_aside_covered(tr, nxt, alive, covered)
     if config.exits_are_not_losses:
         alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
