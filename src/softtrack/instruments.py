@@ -190,14 +190,17 @@ def dragged_trackers(near: np.ndarray, before: np.ndarray, after: np.ndarray, se
     same way, agree with it. None when fewer than ``min_points`` are seen or ``threshold`` is 0."""
     seen = np.asarray(seen, bool)
     dragged = np.zeros(len(seen), bool)
-    if threshold <= 0 or seen.sum() < max(min_points, 4):
+    # most tracked frames have no instrument near a tracker: then neither the dilation nor RANSAC
+    if threshold <= 0 or seen.sum() < max(min_points, 4) or not cv2.countNonZero(near):
         return dragged
     before = np.asarray(before, np.float32).reshape(-1, 2)
     after = np.asarray(after, np.float32).reshape(-1, 2)
+    candidates = seen & on_mask(cv2.dilate(near, np.ones((window, window), np.uint8)), before)
+    if not candidates.any():
+        return dragged
     h, _ = cv2.findHomography(before[seen], after[seen], cv2.RANSAC, threshold)
     if h is None:
         return dragged
     with np.errstate(all="ignore"):  # a point sent to infinity departs by more than any threshold
         departs = ~(np.linalg.norm(geometry.transform_points(h, before) - after, axis=1) <= threshold)
-    reach = cv2.dilate(near, np.ones((window, window), np.uint8))
-    return seen & departs & on_mask(reach, before)
+    return candidates & departs
