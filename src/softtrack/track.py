@@ -6,6 +6,8 @@ A :class:`Track` is the AC between two (re-)initializations: its trackers in the
 
     follow the trackers (pyramidal Lucas-Kanade, forward-backward check)
     -> set aside the trackers an instrument covers (occluded, not lost) and those that left the view
+    -> on the drawing's own track, correct the trackers' drift by their look in the drawing's
+       frame, this frame warped into it by the last motion
     -> enough trackers left?
     -> fit the motion (softtrack.motion_model) and move the polygon; where an instrument hides
        the AC and no tracker is left, the AC keeps the shape it had (the occlusion prior)
@@ -204,6 +206,93 @@ def drop_exits(tr: Track, nxt: np.ndarray, alive: np.ndarray, size: Tuple[int, i
         if alive.any():  # the pile-up test restarts from the trackers still in view
             tr.ref_anchor = tr.ref_points[alive].mean(axis=0)
     return alive
+
+
+#: the spacing (processed px) of the nodes where correct_drift evaluates the last motion; between
+#: them the map is interpolated bilinearly. The field is smooth over an AC; a first version, which
+#: warped the reference frame instead and so inverted the motion at every 8th pixel, spent 9 ms of
+#: a frame on that alone (real1, 640x512)
+_DRIFT_GRID = 16
+
+
+def drift_params(config: TrackerConfig) -> Tuple[dict, dict]:
+    """The Lucas-Kanade parameters of correct_drift's search and of its backward (confirming)
+    pass. The search starts about a frame's motion off (the warp is the last frame's motion): two
+    pyramid levels. The backward pass starts where the tracker is in the reference frame, so a
+    right match is already there: no pyramid and a few iterations confirm it."""
+    search = dict(winSize=(config.lk_window, config.lk_window), maxLevel=min(1, config.lk_levels - 1),
+                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
+    confirm = dict(search, maxLevel=0, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
+    return search, confirm
+
+
+def correct_drift(tr: Track, gray: np.ndarray, config: TrackerConfig) -> int:
+    """Moves each live tracker to where its tissue is by its look in the track's reference frame;
+    returns how many moved. Frame-to-frame Lucas-Kanade adds a little error every frame, and a
+    tracker that comes back from under an instrument starts where the motion puts it, off by
+    the motion's error there; a tracker's reference place does not drift.
+
+    The current frame (``gray``) is warped into the reference frame's coordinates by the last
+    fitted motion (``tr.motion``, reference frame -> the frame before), so that the tissue around
+    each tracker looks there as in the reference frame, deformation and all: Lucas-Kanade's
+    translation-only window then matches it without the bias it has across a deformation (on
+    real1 a window from the reference frame, unwarped, converged 0.2-0.55 px off, started at the
+    truth). Each tracker is looked for from its reference place moved by its last move,
+    confirmed by a backward pass within ``config.drift_fb_threshold`` px, and moved at most
+    ``config.drift_max_shift`` px (processed frame). Nothing when the track has no motion yet,
+    no reference image, or the motion cannot be inverted."""
+    motion = tr.motion
+    if motion is None or tr.ref_gray is None or len(tr.points) < 3:
+        return 0
+    win = config.lk_window
+    h, w = tr.ref_gray.shape[:2]
+    x0, y0 = np.maximum(np.floor(tr.ref_points.min(axis=0) - win - 2), 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(tr.ref_points.max(axis=0) + win + 3), (w, h)).astype(int)
+    if x1 - x0 < 2 * win or y1 - y0 < 2 * win:
+        return 0
+    nx = int(np.ceil((x1 - 1 - x0) / _DRIFT_GRID)) + 1
+    ny = int(np.ceil((y1 - 1 - y0) / _DRIFT_GRID)) + 1
+    gx, gy = np.meshgrid(x0 + _DRIFT_GRID * np.arange(nx), y0 + _DRIFT_GRID * np.arange(ny))
+    with np.errstate(all="ignore"):
+        nodes = motion.apply(np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float64))
+        # each tracker's move since the last frame, taken back by the rigid prior alone (the
+        # deformable inverse, a fixed-point iteration, cost 1.8 ms for 240 trackers): LK's pyramid
+        # absorbs the little the field changes a frame's move
+        try:
+            back_h = np.linalg.inv(motion.h)
+        except np.linalg.LinAlgError:
+            return 0
+        guess = tr.ref_points + (geometry.transform_points(back_h, tr.points)
+                                 - geometry.transform_points(back_h, motion.apply(tr.ref_points)))
+    if not (np.all(np.isfinite(nodes)) and np.all(np.isfinite(guess))):
+        return 0
+    # the map of every pixel of the reference crop into this frame: pixel i of the crop is at
+    # node coordinate i / _DRIFT_GRID
+    u, v = np.meshgrid(np.arange(x1 - x0, dtype=np.float32) / _DRIFT_GRID,
+                       np.arange(y1 - y0, dtype=np.float32) / _DRIFT_GRID)
+    mapping = cv2.remap(nodes.reshape(ny, nx, 2).astype(np.float32), u, v, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+    seen = cv2.remap(gray, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    reference = np.ascontiguousarray(tr.ref_gray[y0:y1, x0:x1])
+    offset = np.array([x0, y0], np.float32)
+    start = (tr.ref_points - offset).astype(np.float32).reshape(-1, 1, 2)
+    lk, lk_back = drift_params(config)
+    found, status, _ = cv2.calcOpticalFlowPyrLK(reference, seen, start, (guess - offset).astype(np.float32)
+                                                .reshape(-1, 1, 2), **lk)
+    back, status_back, _ = cv2.calcOpticalFlowPyrLK(seen, reference, found, start.copy(), **lk_back)
+    with np.errstate(all="ignore"):
+        moved = motion.apply(found.reshape(-1, 2).astype(np.float64) + offset).astype(np.float32)
+        ok = ((status.reshape(-1) == 1) & (status_back.reshape(-1) == 1)
+              & (np.linalg.norm(back.reshape(-1, 2) - start.reshape(-1, 2), axis=1) < config.drift_fb_threshold)
+              & np.isfinite(moved).all(axis=1)
+              & (np.linalg.norm(moved - tr.points, axis=1) <= config.drift_max_shift)
+              # a window reaching past the frame's edge sees the warp's replicated border, which
+              # matches itself both ways: real4's AC leaving the view was dragged to J 0.68
+              & in_view(tr.points, (gray.shape[1], gray.shape[0]), win))
+    if ok.any():
+        tr.points = np.where(ok[:, None], moved, tr.points).astype(np.float32)
+    return int(ok.sum())
 
 
 def too_few_trackers(tr: Track, config: TrackerConfig) -> bool:
@@ -448,6 +537,8 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
     before = tr.points[alive]
     tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
+    if config.drift_max_shift > 0 and tr.hops == 0:
+        correct_drift(tr, p.gray, config)
     if too_few_trackers(tr, config):
         return None, "too few trackers"
     motion, polygon = fit_and_move(tr, config, hidden_anchors(tr, before, tr.points, covering, config))

@@ -468,6 +468,11 @@ class Tracker:
         surgeon = self._reanchor_template()
         if surgeon is None or worker is None or tr.motion is None:
             return
+        if tr.hops == 0 and cfg.drift_max_shift > 0:
+            # the surgeon's own track carries the drawn outline, and drift correction keeps its
+            # trackers on the tissue they started on: a redraw could only add the error its
+            # alignment frame's motion had (real1: J 0.93 -> 0.89 after the instrument left)
+            return
         first_of_refound = tr.hops > 0 and self._reanchor_asked != tr.lineage
         if tr.frames % cfg.reanchor_interval and not first_of_refound:
             return

@@ -105,8 +105,9 @@ def _claimed_jaccards(frames, config):
 def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_real3):
     assert max(t.instrument_fraction for _, t in irrigator_over_real3) > 0.2
     # the AC's own trackers alone: the trackers around it (surround_width) hold it here without
-    # the prior too, so that the prior is tested alone; the defaults are checked below
-    own = dict(surround_width=0.0, min_visible_fraction=0.35)
+    # the prior too, and so does, in part, drift correction (25 Dec: 5 frames below J 0.7 without
+    # the prior), so that the prior is tested alone; the defaults are checked below
+    own = dict(surround_width=0.0, min_visible_fraction=0.35, drift_max_shift=0.0)
     with_prior = _claimed_jaccards(irrigator_over_real3, TrackerConfig(**own))
     without = _claimed_jaccards(irrigator_over_real3, TrackerConfig(occlusion_prior_radius=0.0, **own))
     defaults = _claimed_jaccards(irrigator_over_real3, TrackerConfig())
@@ -120,7 +121,8 @@ def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_
         f"{wrong(with_prior)} frames claimed below J 0.7, the lowest at {min(with_prior):.2f}"
     assert np.mean(with_prior) >= np.mean(without) + 0.03
     # the defaults, measured 24 Dec: every frame claimed, mean J 0.801, lowest 0.68 (6 frames at
-    # 0.68-0.70 around frame 55, where the AC's own trackers alone dip to 0.72)
+    # 0.68-0.70 around frame 55, where the AC's own trackers alone dip to 0.72); with drift
+    # correction (25 Dec) every frame claimed, mean J 0.830, lowest 0.698
     assert len(defaults) >= 0.9 * len(irrigator_over_real3)
     assert min(defaults) >= 0.65 and np.mean(defaults) >= np.mean(with_prior) - 0.02, \
         f"defaults: lowest J {min(defaults):.3f}, mean J {np.mean(defaults):.3f}"

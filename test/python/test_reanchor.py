@@ -138,7 +138,11 @@ def track_with_drift(seq, drift, refound=False, **overrides):
     replenished or uncovered takes its reference place from the motion of its frame, and keeps
     that motion's error): the motion, and the AC with it, is that far off from then on; with
     ``refound``, the track is from then on one re-find away from the drawing, as an AC placed off
-    by a re-initialization. The Jaccard of each later frame and the tracker."""
+    by a re-initialization. The Jaccard of each later frame and the tracker. Drift correction
+    is off (``drift_max_shift`` 0): it moves each tracker to the tissue at its reference place, so
+    shifted reference places would make a consistently shifted, right motion, and the drawing's
+    own track is not re-anchored with it on (test_drift_correction.py)."""
+    overrides.setdefault("drift_max_shift", 0.0)
     tr = Tracker(TrackerConfig.preset("realtime", **overrides))
     tr.init(seq.frames[0], seq.polygon)
     scores = []
@@ -198,11 +202,12 @@ def track_real4(scene, *params):
     deformed re-find), the AC's own trackers alone (no ring around it, which keeps it under the
     instrument) and the origin-side horizon rule (``track_horizon_distance`` 0, which refuses the
     warp of frame 57: with the default bound the AC is tracked on under the instrument until frame
-    88, lost with too few trackers, and not claimed again by the scene), so that the AC lost under
-    the instrument is claimed again by the scene's motion; each frame's Jaccard (None: nothing
-    claimed)."""
+    88, lost with too few trackers, and not claimed again by the scene) and no drift correction
+    (with it, 25 Dec 2026, frames 140-177 stayed at J >= 0.80 without re-anchoring: no drift
+    left for this test to see corrected), so that the AC lost under the instrument
+    is claimed again by the scene's motion; each frame's Jaccard (None: nothing claimed)."""
     return track_scene(scene, "min_reinit_inliers=100000", "refind_deformable=false", "surround_width=0",
-                       "min_visible_fraction=0.35", "track_horizon_distance=0", *params)
+                       "min_visible_fraction=0.35", "track_horizon_distance=0", "drift_max_shift=0", *params)
 
 
 def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):
