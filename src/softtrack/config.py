@@ -255,15 +255,16 @@ class TrackerConfig:
     #: onto the prior's error, no longer did), real2 0.883 -> 0.885, held-out real3 0.859 -> 0.862,
     #: real4 0.868 -> 0.869; no frame claimed below J 0.7 either way.
     uncover_fb_threshold: float = 0.0
-    #: drift correction (softtrack.track.correct_drift; thesis: none): on every frame of the
-    #: drawing's own track each live tracker is looked for by its look in the drawing's frame, this
+    #: drift correction (softtrack.track.correct_drift; thesis: none): on frames of the drawing's
+    #: own track each live tracker is looked for by its look in the drawing's frame, this
     #: frame warped into it by the last motion, and moved there when a backward pass confirms it
     #: within drift_fb_threshold px and the move is at most drift_max_shift px (processed frame;
     #: 0 = off). That track is then not re-anchored (its outline is the drawn one). Frame-to-frame
     #: LK drifts, and trackers back from under an instrument start where the motion puts them: on
     #: real1 3 px from their tissue (median) for the rest of the track (tools/tracker_errors.py),
-    #: 0.4-0.55 px with the correction. Chosen on the real-texture scenes (tools/loss_reasons.py
-    #: --fps 25, one run each, 25 Dec 2026): mean J while visible, 0 -> 12, real1 0.869 -> 0.896,
+    #: 0.37-0.65 px with the correction (frames 120-170). Chosen on the real-texture scenes
+    #: (tools/loss_reasons.py --fps 25, one run each, 25 Dec 2026): mean J while visible, 0 -> 12
+    #: corrected on every frame, real1 0.869 -> 0.896,
     #: real2 0.883 -> 0.889, held-out real3 0.870 -> 0.876, real4 0.887 -> 0.902; before the
     #: blackout (the drawing's track) 0.905 / 0.901 / 0.893 / 0.902 -> 0.930 / 0.911 / 0.902 /
     #: 0.926 against best-homography bounds there of 0.921 / 0.923 / 0.910 / 0.922; no frame
@@ -271,9 +272,16 @@ class TrackerConfig:
     #: tracks too (their re-find frame as the reference) real4's AC, leaving the view, was claimed
     #: at J 0.68 in both runs (0.80 without), so re-found tracks are not corrected; the cause is
     #: not established (docs/results.md, "Drift correction"). 12 px and 1 px are the first values
-    #: tried, not tuned.
+    #: tried, not tuned. drift_every: the correction runs on every drift_every-th frame of the
+    #: track (it costs about 7 ms a frame at 640x512). Every frame / every 2nd / every 3rd, one
+    #: run each (same command and day): real1-4 mean J 0.896/0.889/0.876/0.902, 0.888/0.890/
+    #: 0.873/0.894, 0.893/0.885/0.879/0.891; before the blackout 0.930/0.911/0.902/0.926, 0.925/
+    #: 0.910/0.900/0.928, 0.929/0.905/0.905/0.924: within the runs' spread. `softtrack track` on
+    #: real1, frames 0-180 (the drawing's track), ms median 30.4 every frame, 22.2 every 3rd, 22.2
+    #: without the correction.
     drift_max_shift: float = 12.0
     drift_fb_threshold: float = 1.0
+    drift_every: int = 3
     #: tissue of the AC without trackers (softtrack.track.fill_empty; thesis: never filled): in
     #: the first fill_empty_frames frames of a track, where an anchor of that grid is seen (in view,
     #: no instrument over it) and no live tracker is within this share of the AC's size, new corner
@@ -745,9 +753,9 @@ class TrackerConfig:
                              f"{self.surround_width} and {self.surround_trackers}")
         if not self.instrument_jump_threshold >= 0:
             raise ValueError(f"instrument_jump_threshold must be >= 0, not {self.instrument_jump_threshold}")
-        if not (self.drift_max_shift >= 0 and self.drift_fb_threshold > 0):
-            raise ValueError("need drift_max_shift >= 0 and drift_fb_threshold > 0, not "
-                             f"{self.drift_max_shift} and {self.drift_fb_threshold}")
+        if not (self.drift_max_shift >= 0 and self.drift_fb_threshold > 0 and self.drift_every >= 1):
+            raise ValueError("need drift_max_shift >= 0, drift_fb_threshold > 0 and drift_every >= 1, not "
+                             f"{self.drift_max_shift}, {self.drift_fb_threshold} and {self.drift_every}")
         if not self.uncover_fb_threshold >= 0:
             raise ValueError(f"uncover_fb_threshold must be >= 0, not {self.uncover_fb_threshold}")
         if not (self.occlusion_prior_radius >= 0 and self.occlusion_prior_grid >= 2):

@@ -537,7 +537,7 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
     before = tr.points[alive]
     tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
-    if config.drift_max_shift > 0 and tr.hops == 0:
+    if config.drift_max_shift > 0 and tr.hops == 0 and tr.frames % config.drift_every == 0:
         correct_drift(tr, p.gray, config)
     if too_few_trackers(tr, config):
         return None, "too few trackers"
