@@ -161,41 +161,50 @@ def off_instruments(features: FeatureSet, instruments: Optional[np.ndarray]) -> 
     return FeatureSet(features.points[keep], features.responses[keep], desc)
 
 
-def covered_trackers(instruments: np.ndarray, near: np.ndarray, before: np.ndarray, after: np.ndarray,
-                     alive: np.ndarray, window: int) -> np.ndarray:
+def window_reach(near: np.ndarray, window: int) -> np.ndarray:
+    """``near`` (where instruments are in this frame or were in the one before) grown by a
+    ``window`` x ``window`` px LK window: a tracker there has an instrument in its window. Made
+    once a frame for covered_trackers and dragged_trackers; ``near`` itself when it is empty (most
+    tracked frames: nothing to grow)."""
+    if not cv2.countNonZero(near):
+        return near
+    return cv2.dilate(near, np.ones((window, window), np.uint8))
+
+
+def covered_trackers(instruments: np.ndarray, reach: np.ndarray, before: np.ndarray, after: np.ndarray,
+                     alive: np.ndarray) -> np.ndarray:
     """Which trackers an instrument covers: those Lucas-Kanade followed (``alive``) to a point
-    ``after`` on ``instruments`` (this frame's mask), and those it lost whose ``window`` x ``window``
-    px LK window around their place ``before`` reaches ``near`` (where instruments are in this
-    frame or were in the one before). An instrument entering or leaving a window makes LK fail:
-    such a tracker is occluded, not lost, or an instrument arriving over the AC, or leaving it,
-    fails the live fraction with trackers that are fine."""
+    ``after`` on ``instruments`` (this frame's mask), and those it lost whose LK window around
+    their place ``before`` has an instrument in it (on ``reach``, window_reach's). An instrument
+    entering or leaving a window makes LK fail: such a tracker is occluded, not lost, or an
+    instrument arriving over the AC, or leaving it, fails the live fraction with trackers that
+    are fine."""
     alive = np.asarray(alive, bool)
     covered = on_mask(instruments, after) & alive
     lost = ~alive
     if lost.any():
-        reach = cv2.dilate(near, np.ones((window, window), np.uint8))
         covered[lost] = on_mask(reach, np.asarray(before).reshape(-1, 2)[lost])
     return covered
 
 
-def dragged_trackers(near: np.ndarray, before: np.ndarray, after: np.ndarray, seen: np.ndarray,
-                     window: int, threshold: float, min_points: int = 8) -> np.ndarray:
+def dragged_trackers(reach: np.ndarray, before: np.ndarray, after: np.ndarray, seen: np.ndarray,
+                     threshold: float, min_points: int = 8) -> np.ndarray:
     """Which of the ``seen`` trackers (followed, not covered) an instrument's edge dragged: one
-    whose ``window`` x ``window`` px LK window at its place ``before`` reaches ``near`` (where
-    instruments are in this frame or were in the one before) and whose move to ``after`` departs
-    by more than ``threshold`` px from the homography that RANSAC, at that threshold, fits to the
-    moves of all the seen ones. From one frame to the next tissue moves almost as one homography;
-    an instrument sliding through a window pulls LK along with it, and the tracker then follows
-    the instrument's edge (on real4 up to 48 px from its tissue) while its neighbours, dragged the
-    same way, agree with it. None when fewer than ``min_points`` are seen or ``threshold`` is 0."""
+    whose LK window at its place ``before`` has an instrument in it (on ``reach``,
+    window_reach's) and whose move to ``after`` departs by more than ``threshold`` px from the
+    homography that RANSAC, at that threshold, fits to the moves of all the seen ones. From one
+    frame to the next tissue moves almost as one homography; an instrument sliding through a
+    window pulls LK along with it, and the tracker then follows the instrument's edge (on real4 up
+    to 48 px from its tissue) while its neighbours, dragged the same way, agree with it. None when
+    fewer than ``min_points`` are seen or ``threshold`` is 0."""
     seen = np.asarray(seen, bool)
     dragged = np.zeros(len(seen), bool)
-    # most tracked frames have no instrument near a tracker: then neither the dilation nor RANSAC
-    if threshold <= 0 or seen.sum() < max(min_points, 4) or not cv2.countNonZero(near):
+    # most tracked frames have no instrument near a tracker: then no RANSAC
+    if threshold <= 0 or seen.sum() < max(min_points, 4) or not cv2.countNonZero(reach):
         return dragged
     before = np.asarray(before, np.float32).reshape(-1, 2)
     after = np.asarray(after, np.float32).reshape(-1, 2)
-    candidates = seen & on_mask(cv2.dilate(near, np.ones((window, window), np.uint8)), before)
+    candidates = seen & on_mask(reach, before)
     if not candidates.any():
         return dragged
     h, _ = cv2.findHomography(before[seen], after[seen], cv2.RANSAC, threshold)

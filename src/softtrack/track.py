@@ -33,7 +33,8 @@ import numpy as np
 from softtrack import appearance, geometry, motion_model
 from softtrack.config import TrackerConfig
 from softtrack.features import shi_tomasi_corners
-from softtrack.instruments import covered_trackers, dragged_trackers, grow, instrument_mask, on_mask, tissue_mask
+from softtrack.instruments import (covered_trackers, dragged_trackers, grow, instrument_mask, on_mask, tissue_mask,
+                                  window_reach)
 from softtrack.model_buffer import Patch, crop_patch
 from softtrack.preprocess import Processed
 
@@ -225,6 +226,13 @@ def drift_params(config: TrackerConfig) -> Tuple[dict, dict]:
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01))
     confirm = dict(search, maxLevel=0, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.03))
     return search, confirm
+
+
+def drift_corrected(tr: Track, config: TrackerConfig) -> bool:
+    """Whether ``tr``'s drift is corrected (correct_drift): the drawing's own track (no re-find
+    behind it) with ``drift_max_shift`` > 0. A re-found track is not: with it real4's re-found AC,
+    leaving the view, was claimed at J 0.68 (docs/results.md, "Drift correction")."""
+    return config.drift_max_shift > 0 and tr.hops == 0
 
 
 def correct_drift(tr: Track, gray: np.ndarray, config: TrackerConfig) -> int:
@@ -529,15 +537,16 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
         # lost near an instrument now or in the frame before: LK lost it to the instrument
         near = cv2.bitwise_or(here, instruments(prev))
         covering = instruments(p, covering=True)
-        covered = covered_trackers(covering, near, tr.points, nxt, alive, config.lk_window)
-        covered |= dragged_trackers(near, tr.points, nxt, alive & ~covered, config.lk_window,
-                                    config.instrument_jump_threshold, config.min_homography_points)
+        reach = window_reach(near, config.lk_window)
+        covered = covered_trackers(covering, reach, tr.points, nxt, alive)
+        covered |= dragged_trackers(reach, tr.points, nxt, alive & ~covered, config.instrument_jump_threshold,
+                                    config.min_homography_points)
         nxt, alive = set_aside_covered(tr, nxt, alive, covered)
     if config.exits_are_not_losses:
         alive = drop_exits(tr, nxt, alive, p.size, config.lk_window / 2.0)
     before = tr.points[alive]
     tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
-    if config.drift_max_shift > 0 and tr.hops == 0 and tr.frames % config.drift_every == 0:
+    if drift_corrected(tr, config) and tr.frames % config.drift_every == 0:
         correct_drift(tr, p.gray, config)
     if too_few_trackers(tr, config):
         return None, "too few trackers"

@@ -55,7 +55,7 @@ from softtrack.reanchor import outline_correspondence
 from softtrack.reinit import ReinitOutcome, place_checked, reinitialize
 from softtrack.reinit_worker import ReinitWorker, template_from_frame, trackers_off_instruments
 from softtrack.scene_motion import SceneMotion
-from softtrack.track import Track, advance, corner_points, lk_params, start_track, surround_points
+from softtrack.track import Track, advance, corner_points, drift_corrected, lk_params, start_track, surround_points
 from softtrack.visibility import Visibility, judge_visibility
 
 
@@ -468,7 +468,7 @@ class Tracker:
         surgeon = self._reanchor_template()
         if surgeon is None or worker is None or tr.motion is None:
             return
-        if tr.hops == 0 and cfg.drift_max_shift > 0:
+        if drift_corrected(tr, cfg):
             # the surgeon's own track carries the drawn outline, and drift correction keeps its
             # trackers on the tissue they started on: a redraw could only add the error its
             # alignment frame's motion had (real1: J 0.93 -> 0.89 after the instrument left)

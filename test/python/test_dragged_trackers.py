@@ -6,7 +6,7 @@ scored against the scene's forward map; and the rule itself on a known set of mo
 import numpy as np
 
 from softtrack.config import TrackerConfig
-from softtrack.instruments import dragged_trackers
+from softtrack.instruments import dragged_trackers, window_reach
 from softtrack.sim import realwarp
 from softtrack.tracker import Tracker
 
@@ -21,11 +21,12 @@ def test_only_trackers_that_depart_from_the_frame_to_frame_motion_next_to_an_ins
     far = (before[:, 0] >= 240) & (before[:, 1] >= 140)
     after[by_tool | far] += (6.0, 0.0)  # moved with something else
     seen = np.ones(len(before), bool)
-    dragged = dragged_trackers(near, before, after, seen, 21, 2.0)
+    reach = window_reach(near, 21)
+    dragged = dragged_trackers(reach, before, after, seen, 2.0)
     assert np.array_equal(dragged, by_tool)  # far ones depart too, but no instrument is near them
-    assert not dragged_trackers(near, before, after, seen, 21, 0.0).any()  # off
-    assert not dragged_trackers(near, before, after, seen & by_tool, 21, 2.0).any()  # too few seen
-    assert not dragged_trackers(near, before, before + (3.0, 2.0), seen, 21, 2.0).any()
+    assert not dragged_trackers(reach, before, after, seen, 0.0).any()  # off
+    assert not dragged_trackers(reach, before, after, seen & by_tool, 2.0).any()  # too few seen
+    assert not dragged_trackers(reach, before, before + (3.0, 2.0), seen, 2.0).any()
     assert TrackerConfig.preset("thesis").instrument_jump_threshold == 0.0
 
 

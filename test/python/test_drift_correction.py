@@ -113,3 +113,9 @@ def test_trackers_back_from_under_the_instrument_follow_their_own_tissue(real1):
     assert on[:, 1].min() >= 0.85 and on[later, 1].min() >= 0.93, f"the AC at J {np.round(on[:, 1], 3)}"
     assert on[later, 1].mean() >= off[later, 1].mean() + 0.015, \
         f"mean J {on[later, 1].mean():.3f} with the correction, {off[later, 1].mean():.3f} without"
+
+
+@pytest.mark.parametrize("bad", [{"drift_max_shift": -1.0}, {"drift_fb_threshold": 0.0}, {"drift_every": 0}])
+def test_bad_drift_parameters_are_refused(bad):
+    with pytest.raises(ValueError, match="drift_max_shift >= 0, drift_fb_threshold > 0 and drift_every >= 1"):
+        TrackerConfig(**bad)

@@ -131,7 +131,7 @@ def test_a_tracker_lost_where_an_instrument_reaches_its_window_is_covered_not_lo
     alive = np.array([False, False, True, True])
     # lost 10 px from the margin: within a 21 px LK window; lost far away: lost; followed onto the
     # instrument: covered; followed on the margin: still on tissue
-    assert instruments.covered_trackers(mask, near, before, after, alive, 21).tolist() == [
+    assert instruments.covered_trackers(mask, instruments.window_reach(near, 21), before, after, alive).tolist() == [
         True, False, True, False]
 
 
