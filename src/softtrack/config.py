@@ -50,6 +50,7 @@ THESIS_OVERRIDES: Dict[str, Any] = {
     "ransac_keep_previous": False,
     "instrument_jump_threshold": 0.0,
     "drift_max_shift": 0.0,
+    "frame_area_change": 0.0,
 }
 DETECTORS = ("kaze", "akaze")
 REINIT_METHODS = ("homography", "chan_vese")
@@ -222,6 +223,14 @@ class TrackerConfig:
     #: origin rule followed: real2 0.862-0.866, the simulator's exp2 0.935-0.939 -> 0.920 / 0.922
     #: (1: 0.938 / 0.939). Held out, two runs: real3 unchanged (0.848), real4 0.848 -> 0.861 / 0.855.
     track_horizon_distance: float = 1.0
+    #: the tracking step refuses an AC whose area is more than this factor larger or smaller than
+    #: in the frame before (0 = off; thesis: no such check). Tissue does not halve in 40 ms: the
+    #: truth's largest change from one frame to the next is 1.22 over the simulator's scenes (exp4)
+    #: and 1.17 over the real-texture ones (real1's zoom); on real2, leaving the view, one fit with
+    #: every tracker followed shrank the AC to 0.56 of the truth in one frame and was claimed at
+    #: J 0.56 (25 Dec 2026, fifth session; docs/results.md, "An AC that halves in one frame").
+    #: Assumes about 25 frames a second: at much lower rates real motion may trip it.
+    frame_area_change: float = 1.5
     #: deformable models: a tracker whose residual from the homography exceeds this fraction of
     #: the AC's size (square root of its trackers' hull area) does not vote on the field (tuning
     #: scenes, an earlier version of the outlier filter: 0.15 0.960, 0.25 0.964, 0.4 0.965)
@@ -746,6 +755,8 @@ class TrackerConfig:
             raise ValueError("need reanchor_interval >= 0, reanchor_max_covered, reanchor_min_score and "
                              "reanchor_min_overlap in [0, 1], reanchor_min_gain in [-1, 2], "
                              "refind_hold_covered in [0, 1]")
+        if self.frame_area_change != 0 and not self.frame_area_change > 1.0:
+            raise ValueError(f"frame_area_change must be 0 (off) or > 1, not {self.frame_area_change}")
         if self.track_horizon_distance < 0:
             raise ValueError(f"track_horizon_distance must be >= 0, not {self.track_horizon_distance}")
         if not (self.surround_width >= 0 and self.surround_trackers >= 0):

@@ -393,6 +393,18 @@ def fit_and_move(tr: Track, config: TrackerConfig,
     return motion, polygon
 
 
+def resized_too_fast(before: Optional[np.ndarray], polygon: np.ndarray, factor: float) -> bool:
+    """Whether ``polygon``'s area is more than ``factor`` times larger or smaller than that of
+    ``before`` (the AC in the frame before; None, or ``factor`` 0: never). A fit that does so moved
+    the AC by more than the tissue can move in one frame."""
+    if not factor or before is None or len(before) < 3:
+        return False
+    a0, a1 = geometry.polygon_area(np.asarray(before, np.float64)), geometry.polygon_area(polygon)
+    if not a0 > 0:
+        return False
+    return not (1.0 / factor <= a1 / a0 <= factor)
+
+
 def left_the_view(polygon: np.ndarray, size: Tuple[int, int], min_in_view: float) -> bool:
     """Whether less than ``min_in_view`` of ``polygon``'s area lies inside a ``size`` = (w, h)
     frame; one wholly outside it, or without area, always has."""
@@ -553,6 +565,8 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     motion, polygon = fit_and_move(tr, config, hidden_anchors(tr, before, tr.points, covering, config))
     if motion is None:
         return None, polygon
+    if resized_too_fast(track.polygon, polygon, config.frame_area_change):
+        return None, "the AC changed size too fast"
     if left_the_view(polygon, p.size, config.min_in_view):
         return None, "the AC has left the view"
     if piled_up(tr, motion, polygon, p.size, config):

@@ -64,6 +64,8 @@ COVERED = {
     "make bench-pipeline": [f"{HERE}::test_make_bench_pipeline_on_a_short_scene"],
     ".venv/bin/softtrack bench": ["test/python/test_track_cli.py::test_bench_prints_median_and_p99"],
     "make bench-distance": [f"{HERE}::test_make_bench_distance_prints_median_and_p99"],
+    ".venv/bin/python tools/bench_instrument_mask.py": [
+        f"{HERE}::test_bench_instrument_mask_prints_held_out_recall_precision_and_ms"],
     ".venv/bin/softtrack suite --scenarios real1,real2,real3,real4 --methods realtime": [
         "test/python/test_eval_suite.py::test_suite_on_a_real_texture_scene_reports_its_wrong_claims"],
     "SOFTTRACK_DATA_MIRROR=URL make footage": [f"{HERE}::test_make_footage_from_a_mirror"],
@@ -266,6 +268,19 @@ def test_python_snippet_as_written():
     result = names["result"]
     assert result.phase == "tracking" and result.polygon is not None and result.polygon.shape[1] == 2
     assert polygon_jaccard(result.polygon, np.array(DAVINCI_POLYGON, float)) > 0.9  # a frame of breathing
+
+
+def test_bench_instrument_mask_prints_held_out_recall_precision_and_ms():
+    """As typed (the whole benchmark: 32 frames, a few seconds): the held-out rows of softtrack's
+    mask, both views, and its time a frame at the 1280x720 input's processing size."""
+    r = subprocess.run(readme_argv(".venv/bin/python tools/bench_instrument_mask.py"), cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    row = re.search(r"^softtrack\s+held-out\s+both\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)$", r.stdout, re.M)
+    assert row, r.stdout
+    recall, precision, iou = map(float, row.groups())
+    assert 0 < iou <= min(recall, precision) <= 1
+    assert re.search(r"mask time at 640x360 \(1280x720 input\): median [0-9.]+ ms, p99 [0-9.]+ ms", r.stdout), r.stdout
 
 
 def test_make_bench_distance_prints_median_and_p99():

@@ -100,6 +100,9 @@ def test_bad_inputs(clip, tmp_path):
                                   tmp_path / "no" / "such" / "dir" / "o.jsonl"), "cannot write")
     assert_one_line_error(run_cli("track", d / "frames", "--polygon", poly, "--output",
                                   tmp_path / "o.jsonl", "--param", "scale=9"), "scale")
+    assert_one_line_error(run_cli("track", d / "frames", "--polygon", poly, "--output",
+                                  tmp_path / "o.jsonl", "--param", "frame_area_change=1"),
+                          "frame_area_change must be 0 (off) or > 1")
 
 
 def test_gray_frames_are_refused(clip, tmp_path):
