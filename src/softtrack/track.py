@@ -235,7 +235,8 @@ def drift_corrected(tr: Track, config: TrackerConfig) -> bool:
     return config.drift_max_shift > 0 and tr.hops == 0
 
 
-def correct_drift(tr: Track, gray: np.ndarray, config: TrackerConfig) -> int:
+def correct_drift(tr: Track, gray: np.ndarray, config: TrackerConfig,
+                  covering: Optional[np.ndarray] = None) -> int:
     """Moves each live tracker to where its tissue is by its look in the track's reference frame;
     returns how many moved. Frame-to-frame Lucas-Kanade adds a little error every frame, and a
     tracker that comes back from under an instrument starts where the motion puts it, off by
@@ -298,6 +299,10 @@ def correct_drift(tr: Track, gray: np.ndarray, config: TrackerConfig) -> int:
               # a window reaching past the frame's edge sees the warp's replicated border, which
               # matches itself both ways: real4's AC leaving the view was dragged to J 0.68
               & in_view(tr.points, (gray.shape[1], gray.shape[0]), win))
+    if covering is not None and ok.any():
+        # never onto an instrument: the step set aside the trackers it covers before this
+        # correction, so a tracker moved onto it would stay live there
+        ok[ok] = ~on_mask(covering, moved[ok])
     if ok.any():
         tr.points = np.where(ok[:, None], moved, tr.points).astype(np.float32)
     return int(ok.sum())
@@ -559,7 +564,7 @@ def advance(track: Track, prev: Processed, p: Processed, config: TrackerConfig, 
     before = tr.points[alive]
     tr.points, tr.ref_points = nxt[alive], tr.ref_points[alive]
     if drift_corrected(tr, config) and tr.frames % config.drift_every == 0:
-        correct_drift(tr, p.gray, config)
+        correct_drift(tr, p.gray, config, covering)
     if too_few_trackers(tr, config):
         return None, "too few trackers"
     motion, polygon = fit_and_move(tr, config, hidden_anchors(tr, before, tr.points, covering, config))

@@ -13,6 +13,7 @@ from softtrack.geometry import polygon_jaccard
 from softtrack.preprocess import preprocess
 from softtrack.sim import realwarp
 from softtrack.track import correct_drift, corner_points, start_track
+from softtrack.instruments import on_mask
 from softtrack.tracker import Tracker
 
 CFG = TrackerConfig.preset("realtime")
@@ -75,6 +76,21 @@ def test_no_tracker_moves_further_than_the_bound_and_nothing_without_a_motion(re
     tr.points, tr.motion = start.copy(), None
     assert correct_drift(tr, gray, CFG) == 0 and np.array_equal(tr.points, start)
     assert TrackerConfig.preset("thesis").drift_max_shift == 0.0
+
+
+def test_no_tracker_is_moved_onto_an_instrument(real1):
+    # the step sets aside the trackers an instrument covers before the correction: a tracker
+    # moved onto it afterwards would stay live there
+    scene, frames, _ = real1
+    rng = np.random.default_rng(2)
+    tr, gray, true = drifted_track(scene, frames, 30, rng.uniform(0.5, 6.0, 150), rng)
+    covering = np.zeros(gray.shape, np.uint8)
+    covering[:, : gray.shape[1] // 2] = 255  # an instrument over the left half of the frame
+    start = tr.points.copy()
+    moved = correct_drift(tr, gray, CFG, covering)
+    assert moved > 0
+    changed = np.linalg.norm(tr.points - start, axis=1) > 0
+    assert changed.any() and not on_mask(covering, tr.points[changed]).any()
 
 
 def follow_real1(real1, **overrides):

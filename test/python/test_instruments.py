@@ -13,7 +13,7 @@ import pytest
 
 from softtrack import instruments
 from softtrack.config import TrackerConfig
-from softtrack.geometry import polygon_jaccard, polygon_mask
+from softtrack.geometry import polygon_area, polygon_jaccard, polygon_mask
 from softtrack.preprocess import resize
 from softtrack.synthetic import data_dir
 from softtrack.tracker import TRACKING, Tracker, TrackResult
@@ -176,8 +176,11 @@ def test_thesis_preset_has_no_instrument_masking():
 # ------------------------------------------------------------------------------ the tracker
 def test_instrument_pixels_never_seed_trackers_on_a_real_frame():
     """An AC drawn 43 % over the irrigator's body in tools frame 0012: no tracker starts on the drawn
-    instrument, and none on softtrack's mask, at init or in the frames after (replenishment)."""
+    instrument, and none is on softtrack's mask (with its margins capped by the AC's size, as the
+    tracker makes it) or on the drawn instrument of its frame, at init or in the frames after
+    (replenishment)."""
     frames = [tools_frame(i)[0] for i in range(12, 21)]
+    truths = [tools_frame(i)[1] for i in range(12, 21)]
     truth = tools_frame(12)[1]
     polygon = np.array([[420, 420], [560, 380], [620, 530], [450, 535]], float)
     inside = polygon_mask(polygon, truth.shape) > 0
@@ -189,12 +192,14 @@ def test_instrument_pixels_never_seed_trackers_on_a_real_frame():
         pts = tracker.tracker_points
         assert len(pts) >= config.min_trackers
         assert not instruments.on_mask(truth.astype(np.uint8), pts).any()
-        for frame in frames[1:]:
+        ac_size = np.sqrt(polygon_area(polygon)) * config.scale  # the tracker's, processing px
+        for frame, drawn in zip(frames[1:], truths[1:]):
             result = tracker.update(frame)
             if result.polygon is None:
                 continue
-            mask = instruments.instrument_mask(resize(frame, config.scale), config)
+            mask = instruments.instrument_mask(resize(frame, config.scale), config, ac_size)
             assert not instruments.on_mask(mask, tracker.tracker_points * config.scale).any()
+            assert not instruments.on_mask(drawn.astype(np.uint8), tracker.tracker_points).any()
     finally:
         tracker.close()
 

@@ -106,8 +106,10 @@ def test_an_ac_under_the_irrigator_is_not_squashed_while_claimed(irrigator_over_
     assert max(t.instrument_fraction for _, t in irrigator_over_real3) > 0.2
     # the AC's own trackers alone: the trackers around it (surround_width) hold it here without
     # the prior too, and so does, in part, drift correction (25 Dec: 5 frames below J 0.7 without
-    # the prior), so that the prior is tested alone; the defaults are checked below
-    own = dict(surround_width=0.0, min_visible_fraction=0.35, drift_max_shift=0.0)
+    # the prior), so that the prior is tested alone; and so do the instrument margins capped by the
+    # AC's size (instrument_ac_margin, 25 Dec, fifth session: more of the AC keeps trackers); the
+    # defaults are checked below
+    own = dict(surround_width=0.0, min_visible_fraction=0.35, drift_max_shift=0.0, instrument_ac_margin=0.0)
     with_prior = _claimed_jaccards(irrigator_over_real3, TrackerConfig(**own))
     without = _claimed_jaccards(irrigator_over_real3, TrackerConfig(occlusion_prior_radius=0.0, **own))
     defaults = _claimed_jaccards(irrigator_over_real3, TrackerConfig())

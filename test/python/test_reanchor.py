@@ -204,10 +204,13 @@ def track_real4(scene, *params):
     warp of frame 57: with the default bound the AC is tracked on under the instrument until frame
     88, lost with too few trackers, and not claimed again by the scene) and no drift correction
     (with it, 25 Dec 2026, frames 140-177 stayed at J >= 0.80 without re-anchoring: no drift
-    left for this test to see corrected), so that the AC lost under the instrument
-    is claimed again by the scene's motion; each frame's Jaccard (None: nothing claimed)."""
+    left for this test to see corrected) and the instrument margins uncapped (instrument_ac_margin 0:
+    capped, more of the AC keeps trackers under the instrument and it is not lost there), so that
+    the AC lost under the instrument is claimed again by the scene's motion; each frame's Jaccard
+    (None: nothing claimed)."""
     return track_scene(scene, "min_reinit_inliers=100000", "refind_deformable=false", "surround_width=0",
-                       "min_visible_fraction=0.35", "track_horizon_distance=0", "drift_max_shift=0", *params)
+                       "min_visible_fraction=0.35", "track_horizon_distance=0", "drift_max_shift=0",
+                       "instrument_ac_margin=0", *params)
 
 
 def test_a_scene_recovery_that_drifts_is_redrawn_on_real_tissue(real4_until_the_blackout):
