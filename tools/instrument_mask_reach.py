@@ -40,7 +40,7 @@ import json
 import os
 import sys
 import time
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List
 
 import cv2
 import numpy as np
@@ -48,7 +48,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "src"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from bench_instrument_mask import HELD_OUT, TUNE, VIEWS, load_frame, pixel_counts, scores  # noqa: E402
+from bench_instrument_mask import HELD_OUT, TUNE, VIEWS, evaluate, load_frame  # noqa: E402
 from softtrack import instruments  # noqa: E402
 from softtrack.cli import UserError  # noqa: E402
 from softtrack.config import TrackerConfig  # noqa: E402
@@ -173,10 +173,9 @@ def run(argv=None) -> int:
     tune_keys = [(v, i) for v in VIEWS for i in TUNE]
     held_keys = [(v, i) for v in VIEWS for i in HELD_OUT]
     held_truth = np.concatenate([frames[k][1].ravel() for k in held_keys])
-    out: dict = {"scale": config.scale, "held_out_frames": len(held_keys), "sets": {}}
-    mask = np.concatenate([(instruments.instrument_mask(frames[k][0], config) > 0).ravel()
-                           for k in held_keys])
-    out["softtrack"] = scores(pixel_counts(mask, held_truth))
+    out: dict = {"scale": config.scale, "held_out_frames": len(held_keys), "sets": {}, "ms": {}}
+    out["softtrack"] = evaluate([frames[k] for k in held_keys],
+                                lambda color: instruments.instrument_mask(color, config))
     for feature_set in sets:
         feats = {k: features(frames[k][0], neighbour(*k), feature_set) for k in tune_keys + held_keys}
         picks = {k: sample(len(feats[k]), TRAIN_PIXELS_PER_FRAME, rng) for k in tune_keys}
@@ -194,8 +193,8 @@ def run(argv=None) -> int:
             t0 = time.perf_counter()
             stage1.predict_proba(features(frames[k][0], neighbour(*k), feature_set))
             times.append((time.perf_counter() - t0) * 1000.0)
-        row = {"ms": float(np.median(times))}
-        row["stage 1"] = operating_points(np.concatenate([p1[k].ravel() for k in held_keys]), held_truth)
+        out["ms"][feature_set] = float(np.median(times))
+        row = {"stage 1": operating_points(np.concatenate([p1[k].ravel() for k in held_keys]), held_truth)}
         # stage 2, cross-fitted: the tune frames' stage-1 maps come from models that did not see them
         halves = [tune_keys[0::2], tune_keys[1::2]]
         p1_tune = {}
@@ -219,13 +218,11 @@ def run(argv=None) -> int:
     print(f"{'learned baseline':<34} {'recall@P>=0.60':>14} {'prec@R>=0.90':>12} {'best IoU (R, P)':>22}")
     for feature_set, row in out["sets"].items():
         for stage, o in row.items():
-            if stage == "ms":
-                continue
             print(f"{feature_set + ', ' + stage:<34} {o['recall_at_precision']:14.3f} "
                   f"{o['precision_at_recall']:12.3f}   {o['best_iou']:.3f} ({o['best_iou_recall']:.2f}, "
                   f"{o['best_iou_precision']:.2f})")
     print("stage 1 per frame (features and trees, median of 8 held-out frames): " +
-          ", ".join(f"{name} {row['ms']:.0f} ms" for name, row in out["sets"].items()))
+          ", ".join(f"{name} {ms:.0f} ms" for name, ms in out["ms"].items()))
     return 0
 
 
