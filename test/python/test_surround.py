@@ -86,3 +86,29 @@ def test_the_ring_is_realtime_only_and_checked():
             TrackerConfig(**bad)
     with pytest.raises(ValueError, match="min_in_view"):
         TrackerConfig(min_in_view=1.5)
+
+
+@pytest.fixture(scope="module")
+def real4_leaving_the_view(tmp_path_factory):
+    """real4's frames 0-239 as `softtrack simulate real4` renders them: the irrigator over the AC
+    (frames 38-110), the blackout (178-190) and the fast pan and zoom that takes the AC out of
+    view (frames 228-233)."""
+    return write_scene("real4", 240, tmp_path_factory.mktemp("real4"))
+
+
+def test_an_ac_leaving_the_view_fast_is_not_claimed_wrong(real4_leaving_the_view):
+    """`softtrack track` as a user types it. Leaving the view, the outline lags the pan, so its own
+    in-view share reads high (frame 230: 0.51 against the truth's 0.36). With the margins capped
+    and min_in_view 0.5, frame 230 was claimed at J 0.699 in both runs of tools/loss_reasons.py
+    --fps 25 and at 0.632 through this command (25 Dec 2026); with min_in_view 0.6 (the default)
+    the worst claimed frame was 0.795, and none is claimed once the AC is out of view."""
+    _, truths = real4_leaving_the_view
+    leaving = [i for i in range(220, 240) if truths[i].in_image_fraction < 0.999]
+    assert leaving and min(truths[i].in_image_fraction for i in leaving) < 0.1, "the AC no longer leaves"
+    js = track_scene(real4_leaving_the_view)
+    worst = min(j for j in js if j is not None)
+    assert worst >= 0.7, f"an AC claimed at Jaccard {worst:.3f}"
+    assert any(js[i] is not None for i in range(200, 226)), "not tracked up to the pan: nothing tested"
+    absent = [i for i, t in enumerate(truths) if t.visibility in ("TO", "OFV")]
+    claimed_absent = [i for i in absent if js[i] is not None]
+    assert not claimed_absent, f"claimed while the AC is not seen, frames {claimed_absent}"
